@@ -1,0 +1,42 @@
+# sah: SAH-Drive re-implementation toolkit. `make help` lists the targets.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+PYTEST_ARGS ?=
+
+.DEFAULT_GOAL := help
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-12s\033[0m %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP) ## create .venv and install sah with its dev tools
+
+demo: $(STAMP) ## run the main job on the embedded benchmark (lists and renders the interplan split)
+	$(BIN)/sah scenarios --split interplan --limit 80
+	$(BIN)/sah scenarios --split interplan --render outputs/demo/render --limit 8 --per-type 1
+
+test: $(STAMP) ## run the fast test suite (slow end-to-end tests excluded)
+	$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS)
+
+test-full: $(STAMP) ## run every test, slow ones included
+	$(BIN)/pytest -q $(PYTEST_ARGS)
+
+bench: $(STAMP) ## measure the budgets of DESIGN.md section 5 (writes outputs/bench/bench.json)
+	$(BIN)/python -m bench.run
+
+lint: $(STAMP) ## ruff over the package and the tests
+	$(BIN)/ruff check sah_cli tests bench
+
+clean: ## remove caches (keeps .venv and outputs)
+	rm -rf .pytest_cache .ruff_cache build *.egg-info
+	find . -name __pycache__ -not -path './.venv/*' -prune -exec rm -rf {} +
+
+.PHONY: help setup demo test test-full bench lint clean

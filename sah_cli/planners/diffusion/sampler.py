@@ -1,0 +1,192 @@
+"""Diffusion proposal sampling: Verlet standardisation, the reverse DDIM loop, local -> global poses.
+
+Stage: learning branch of the SAH planner (``reference/sah_drive_facts.md`` §1.5, §2.3, §2.6).
+The model diffuses standardised Verlet actions, a_k = (p_k - 2 p_{k-1} + p_{k-2}) / 4, of the 16
+future poses (0.5 s apart) given the two poses before them.
+
+Spacing fix (``docs/fidelity.md``): the reference prepends the last two *history* frames, which are
+0.35 s (training) or 0.4 s (simulation) apart, so the constant-velocity prior of the first action is
+mis-scaled and differs between training and test. Here ``prev2`` must hold the ego poses at
+**-0.5 s and 0 s** in the current ego frame (the second is (0, 0, 0)), spaced like the future.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from sah_cli.geometry import to_global
+from sah_cli.planners.diffusion.model import DiffusionProposalModel
+from sah_cli.planners.diffusion.schedule import NoiseSchedule
+
+#: Divisor of the Verlet actions (the reference's "magic" max_dist = 4).
+VERLET_SCALE = 4.0
+#: Spacing of the 16 predicted poses [s].
+FUTURE_DT_S = 0.5
+#: DDIM steps used when a caller does not say (N = 256, d = 16: about 190 ms on 2 CPU threads).
+DEFAULT_STEPS = 10
+HEADING = 2
+
+TensorOrArray = torch.Tensor | npt.NDArray[np.float64]
+
+
+def _as_tensor(x: TensorOrArray) -> tuple[torch.Tensor, bool]:
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(x), True
+    return x, False
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
+
+
+def _steps(poses: torch.Tensor) -> torch.Tensor:
+    """Differences along the time axis ``[..., L, 3] -> [..., L-1, 3]``, heading differences wrapped."""
+    d = poses[..., 1:, :] - poses[..., :-1, :]
+    return torch.cat([d[..., :HEADING], _wrap(d[..., HEADING:])], dim=-1)
+
+
+def to_actions(future: TensorOrArray, prev2: TensorOrArray, scale: float = VERLET_SCALE) -> TensorOrArray:
+    """Standardised Verlet actions a_k = (p_k - 2 p_{k-1} + p_{k-2}) / scale.
+
+    Args:
+        future: ``[B, 16, 3]`` poses (x [m], y [m], heading [rad]) at 0.5 s .. 8.0 s, ego frame.
+        prev2: ``[B, 2, 3]`` (or ``[2, 3]``) poses at -0.5 s and 0 s, same frame and spacing.
+        scale: divisor of the second differences.
+    Returns:
+        ``[B, 16, 3]`` actions, same type (tensor or array) as ``future``. Heading differences are
+        wrapped to [-pi, pi), so a heading sequence that crosses +-pi gives small actions.
+    """
+    fut, is_np = _as_tensor(future)
+    p2, _ = _as_tensor(prev2)
+    p2 = p2.to(fut).expand(*fut.shape[:-2], 2, fut.shape[-1])
+    v = _steps(torch.cat([p2, fut], dim=-2))
+    actions = (v[..., 1:, :] - v[..., :-1, :]) / scale
+    return actions.numpy() if is_np else actions
+
+
+def from_actions(actions: TensorOrArray, prev2: TensorOrArray, scale: float = VERLET_SCALE) -> TensorOrArray:
+    """Inverse of :func:`to_actions`: integrate p_k = 2 p_{k-1} - p_{k-2} + scale * a_k from ``prev2``.
+
+    Args:
+        actions: ``[B, 16, 3]`` standardised actions.
+        prev2: ``[B, 2, 3]`` (or ``[2, 3]``) poses at -0.5 s and 0 s.
+    Returns:
+        ``[B, 16, 3]`` poses, same type as ``actions``. Headings are continuous (not wrapped).
+    """
+    act, is_np = _as_tensor(actions)
+    p2, _ = _as_tensor(prev2)
+    p2 = p2.to(act).expand(*act.shape[:-2], 2, act.shape[-1])
+    # v_k = p_k - p_{k-1} = v_0 + scale * sum_{j<=k} a_j ;  p_k = p_0 + sum_{j<=k} v_j
+    v0 = _steps(p2)
+    v = v0 + scale * torch.cumsum(act, dim=-2)
+    poses = p2[..., 1:, :] + torch.cumsum(v, dim=-2)
+    return poses.numpy() if is_np else poses
+
+
+def _batch(x: torch.Tensor, n: int, rank: int, name: str) -> torch.Tensor:
+    """Give ``x`` a leading batch of ``n`` (from none, 1 or n)."""
+    if x.ndim == rank - 1:
+        x = x[None]
+    if x.ndim != rank or x.shape[0] not in (1, n):
+        raise ValueError(f"{name} must have shape [{n} or 1, ...] with {rank} dims, got {tuple(x.shape)}")
+    return x.expand(n, *x.shape[1:])
+
+
+def sample_actions(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray,
+                   num_samples: int, steps: int = DEFAULT_STEPS, eta: float = 0.0,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+    """Draw ``num_samples`` standardised Verlet-action samples ``[N, 16, 3]`` in one batch.
+
+    DDIM from x_{T-1} ~ N(0, I) over ``schedule.timesteps(steps)`` (trailing spacing) to the clean
+    sample. Runs under ``torch.no_grad`` with the model in eval mode (its previous mode is restored).
+
+    Args:
+        history: ``[5, 7]``, ``[1, 5, 7]`` or ``[N, 5, 7]`` ego history (see the model).
+        steps: number of denoiser calls.
+        eta: DDIM stochasticity (0 = deterministic given the initial noise).
+        generator: source of all randomness (initial noise and, for eta > 0, step noise).
+    """
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    if model.cfg.T != schedule.T:
+        raise ValueError(f"model T = {model.cfg.T} differs from schedule T = {schedule.T}")
+    device = next(model.parameters()).device
+    hist, _ = _as_tensor(history)
+    hist = _batch(hist.to(device=device, dtype=torch.float32), num_samples, 3, "history")
+    shape = (num_samples, model.cfg.future_poses, 3)
+    noise_device = generator.device if generator is not None else device
+    x = torch.randn(shape, generator=generator, device=noise_device).to(device)
+    ts = schedule.timesteps(steps)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for i, t in enumerate(ts):
+                t_prev = ts[i + 1] if i + 1 < len(ts) else -1
+                eps = model(hist, x, torch.full((num_samples,), t, dtype=torch.long, device=device))
+                x = schedule.ddim_step(x, eps, t, t_prev, eta=eta, generator=generator).prev_sample
+    finally:
+        model.train(was_training)
+    return x
+
+
+def sample_proposals(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray,
+                     prev2: TensorOrArray, num_samples: int, steps: int = DEFAULT_STEPS, eta: float = 0.0,
+                     generator: torch.Generator | None = None, scale: float = VERLET_SCALE) -> torch.Tensor:
+    """Sample ``num_samples`` future pose sequences ``[N, 16, 3]`` (float64, current ego frame).
+
+    Args:
+        history: ``[5, 7]`` / ``[1, 5, 7]`` / ``[N, 5, 7]`` ego history in the current ego frame.
+        prev2: ``[2, 3]`` / ``[1, 2, 3]`` / ``[N, 2, 3]`` poses at -0.5 s and 0 s (module docstring).
+        steps, eta, generator: see :func:`sample_actions`.
+    Returns:
+        Poses at 0.5 .. 8.0 s (x [m], y [m], continuous heading [rad]); may hold NaN/inf if the
+        model does (filter with :func:`finite_mask`).
+    """
+    actions = sample_actions(model, schedule, history, num_samples, steps, eta, generator)
+    p2, _ = _as_tensor(prev2)
+    p2 = _batch(p2.to(device=actions.device, dtype=torch.float64), num_samples, 3, "prev2")
+    return from_actions(actions.double(), p2, scale)
+
+
+def local_to_global(poses_local: TensorOrArray, ego_pose: npt.ArrayLike, dt_out: float = 0.1,
+                    dt_in: float = FUTURE_DT_S) -> npt.NDArray[np.float64]:
+    """Prepend the current pose, resample in time and express the proposals in the world frame.
+
+    Args:
+        poses_local: ``[N, K, 3]`` poses at dt_in, 2 dt_in, ..., K dt_in in the ego frame.
+        ego_pose: current ego (x [m], y [m], yaw [rad]) in the world frame.
+        dt_out: output spacing [s]; must divide dt_in.
+    Returns:
+        ``[N, K dt_in / dt_out + 1, 3]`` world-frame poses from t = 0 (the ego pose itself),
+        linear in x, y and in the unwrapped heading, heading wrapped to [-pi, pi). K = 16, dt_out =
+        0.1 gives 81 poses.
+    """
+    if isinstance(poses_local, torch.Tensor):
+        poses_local = poses_local.detach().cpu().numpy()
+    p = np.asarray(poses_local, dtype=np.float64)
+    ratio = dt_in / dt_out
+    if dt_out <= 0 or abs(ratio - round(ratio)) > 1e-9:
+        raise ValueError(f"dt_out = {dt_out} s must be positive and divide dt_in = {dt_in} s")
+    n, k = p.shape[0], p.shape[1]
+    # Shape: (N, K + 1, 3) with the current pose (0, 0, 0) first.
+    p = np.concatenate([np.zeros((n, 1, 3)), p], axis=1)
+    p[..., HEADING] = np.unwrap(p[..., HEADING], axis=1)
+    r = round(ratio)
+    j = np.arange(k * r + 1)
+    lo = np.minimum(j // r, k - 1)
+    frac = (j - lo * r)[:, None] / r
+    out = p[:, lo] * (1.0 - frac) + p[:, lo + 1] * frac
+    return to_global(out, np.asarray(ego_pose, dtype=np.float64))
+
+
+def finite_mask(poses: TensorOrArray) -> npt.NDArray[np.bool_]:
+    """``[N]`` True where every number of sample ``poses[i]`` (``[N, ...]``) is finite."""
+    if isinstance(poses, torch.Tensor):
+        poses = poses.detach().cpu().numpy()
+    p = np.asarray(poses)
+    return np.isfinite(p.reshape(p.shape[0], -1)).all(axis=1)

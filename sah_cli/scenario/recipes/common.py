@@ -1,0 +1,383 @@
+"""Building blocks shared by the scenario recipes: towns, ego set-up, traffic, lights, assembly, checks."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import shapely
+
+from sah_cli.geometry import Array, box_corners, boxes_overlap, project_points
+from sah_cli.map.model import LightProgram, RoadMap
+from sah_cli.map.towns import build_town
+from sah_cli.scenario.driver import (
+    CENTER_FRAC,
+    PACIFICA,
+    BypassSpec,
+    PedestrianSpec,
+    StaticSpec,
+    VehicleSpec,
+    WorldLog,
+    sample_driver,
+    simulate,
+)
+from sah_cli.scenario.paths import build_path, follow_route, random_route
+from sah_cli.scenario.scenario import DT, HISTORY_STEPS, AgentTracks, Scenario
+from sah_cli.types import AgentType, Behavior, LightState, StateIdx, TurnKind
+
+TOWN_SEEDS = 3  # town instances per city; a scenario uses town seed ``seed % TOWN_SEEDS``
+EGO_REAR_TO_CENTER = PACIFICA["length"] * CENTER_FRAC
+
+
+class RecipeRejected(Exception):
+    """The sampled layout does not work (no fitting road, the expert fails); try another seed."""
+
+
+@lru_cache(maxsize=16)
+def town_map(town: str, seed: int) -> RoadMap:
+    return build_town(town, seed % TOWN_SEEDS)
+
+
+@dataclass
+class Plan:
+    """What a recipe lays out; :func:`realise` simulates and assembles it into a Scenario."""
+
+    town: str
+    map: RoadMap
+    duration_s: float
+    vehicles: list[VehicleSpec]  # vehicles[0] is the ego
+    statics: list[StaticSpec] = field(default_factory=list)
+    pedestrians: list[PedestrianSpec] = field(default_factory=list)
+    bypass: BypassSpec | None = None
+    light_programs: dict[int, LightProgram] | None = None
+    agent_behavior: Behavior = Behavior.DEFAULT
+    long_tail: bool = False
+    goal_lanes: tuple[int, ...] = ()
+    reference_lanes: tuple[int, ...] = ()  # long-tail: the route centerline for the progress reference
+    reference_start: Array | None = None
+    obstacle_points: Array | None = None
+    meta: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------- map helpers
+def lanes_where(road_map: RoadMap, pred) -> list[int]:
+    return [lid for lid in sorted(road_map.lanes) if pred(road_map.lanes[lid])]
+
+
+def approach_lanes(road_map: RoadMap, turn: TurnKind, min_length: float = 60.0) -> list[tuple[int, int]]:
+    """(lane, connector) pairs where the lane ends at a signalised connector of kind ``turn``."""
+    out = []
+    for lid in sorted(road_map.lanes):
+        lane = road_map.lanes[lid]
+        if lane.is_connector or lane.length < min_length:
+            continue
+        for c in lane.successors:
+            cl = road_map.lanes[c]
+            if cl.turn == turn and cl.light_group is not None:
+                out.append((lid, c))
+    return out
+
+
+def green_at(programs: dict[int, LightProgram], junction: int, group: int, t_green: float,
+             ) -> dict[int, LightProgram]:
+    """Programs with ``junction`` shifted so that ``group`` turns green at log time ``t_green``."""
+    prog = programs[junction]
+    start = 0.0
+    for groups, green in zip(prog.phases, prog.green_s):
+        if group in groups:
+            break
+        start += green + prog.yellow_s + prog.all_red_s
+    offset = (start - t_green) % prog.cycle_s
+    out = dict(programs)
+    out[junction] = dataclasses.replace(prog, offset_s=float(offset))
+    return out
+
+
+def red_until(programs: dict[int, LightProgram], junction: int, group: int, t_green: float):
+    """Same as :func:`green_at` (the group is red before ``t_green`` by construction of the cycle)."""
+    return green_at(programs, junction, group, t_green)
+
+
+def route_from(road_map: RoadMap, lane: int, length: float, rng: np.random.Generator,
+               via: int | None = None) -> list[int]:
+    """A roadblock route from ``lane`` (through connector ``via`` first, when given)."""
+    if via is None:
+        route = random_route(road_map, lane, length, rng)
+    else:
+        conn = road_map.lanes[via]
+        nxt_lane = conn.successors[0]
+        rest = random_route(road_map, nxt_lane, max(length - road_map.lanes[lane].length - conn.length, 10.0), rng)
+        route = [road_map.lanes[lane].roadblock, conn.roadblock, *rest]
+    return route
+
+
+def ego_spec(road_map: RoadMap, lane: int, s: float, speed: float, route: list[int],
+             rng: np.random.Generator, **kw) -> VehicleSpec:
+    return VehicleSpec(route=route, lane=lane, s=float(s), speed=float(speed), params=sample_driver(rng, ego=True),
+                       length=PACIFICA["length"], width=PACIFICA["width"], height=PACIFICA["height"],
+                       is_ego=True, **kw)
+
+
+def vehicle_size(rng: np.random.Generator, long: bool = False) -> tuple[float, float, float]:
+    if long:
+        return float(rng.uniform(10.0, 12.5)), float(rng.uniform(2.45, 2.6)), float(rng.uniform(3.0, 3.6))
+    return float(rng.uniform(4.3, 5.3)), float(rng.uniform(1.8, 2.1)), float(rng.uniform(1.4, 1.9))
+
+
+def lane_point(road_map: RoadMap, lane: int, s: float, lateral: float = 0.0) -> tuple[float, float, float]:
+    ln = road_map.lanes[lane]
+    s = float(np.clip(s, 0.0, ln.length))
+    x = float(np.interp(s, ln.s, ln.centerline[:, 0]))
+    y = float(np.interp(s, ln.s, ln.centerline[:, 1]))
+    h = float(np.interp(s, ln.s, np.unwrap(ln.headings)))
+    return x - np.sin(h) * lateral, y + np.cos(h) * lateral, h
+
+
+def lane_ahead(road_map: RoadMap, lane: int, s: float, dist: float) -> tuple[int, float] | None:
+    """(lane, s) reached ``dist`` metres ahead along straight-preferring successors (None at a dead end)."""
+    cur, pos = lane, s + dist
+    while pos > road_map.lanes[cur].length:
+        pos -= road_map.lanes[cur].length
+        succ = road_map.lanes[cur].successors
+        if not succ:
+            return None
+        straight = [x for x in succ if road_map.lanes[x].turn in (TurnKind.STRAIGHT, TurnKind.NONE)]
+        cur = (straight or list(succ))[0]
+    return cur, pos
+
+
+# ---------------------------------------------------------------------------- traffic
+def spawn_traffic(road_map: RoadMap, rng: np.random.Generator, centre: Array, radius: float,
+                  gap_range: tuple[float, float], occupied: list[Array], speed_factor: float = 0.8,
+                  lanes: list[int] | None = None, behavior: Behavior = Behavior.DEFAULT,
+                  lane_changes: bool = True, route_length: float = 400.0, max_vehicles: int = 40,
+                  base_speed: float | None = None, allow_connectors: bool = False) -> list[VehicleSpec]:
+    """Place vehicles along lanes near ``centre`` with rear-axle gaps drawn from ``gap_range``.
+
+    ``occupied`` holds box corners ``[4, 2]`` that new vehicles must keep 2 m away from (the ego,
+    obstacles). Speeds start at ``speed_factor`` x the limit (or ``base_speed``), reduced so that
+    each car can stop behind the car ahead and before the end of its lane.
+    """
+    if lanes is None:
+        lanes = [lid for lid in road_map.lanes_near(centre, radius)
+                 if allow_connectors or not road_map.lanes[lid].is_connector]
+    specs: list[VehicleSpec] = []
+    boxes = [b for b in occupied]
+    for lid in lanes:
+        lane = road_map.lanes[lid]
+        if lane.is_connector and not allow_connectors:
+            continue
+        pos = lane.length - float(rng.uniform(2.0, gap_range[1]))
+        prev_v, prev_pos = None, None
+        while pos > 2.0 and len(specs) < max_vehicles:
+            length, width, height = vehicle_size(rng)
+            x, y, h = lane_point(road_map, lid, pos)
+            if np.hypot(x - centre[0], y - centre[1]) <= radius:
+                c = CENTER_FRAC * length
+                corners = box_corners(x + np.cos(h) * c, y + np.sin(h) * c, h, length + 4.0, width + 1.5)
+                clash = any(boxes_overlap(corners, b) for b in boxes)
+                if not clash:
+                    limit = lane.speed_limit if np.isfinite(lane.speed_limit) else 13.0
+                    v = base_speed if base_speed is not None else speed_factor * limit * float(rng.uniform(0.85, 1.1))
+                    v = min(v, np.sqrt(2.0 * 2.5 * max(lane.length - pos - 3.0, 0.0)) + 1.0)
+                    if prev_pos is not None:
+                        room = prev_pos - pos - length - 2.0
+                        v = min(v, max(room, 0.0) / 1.5, prev_v + 1.0)
+                    v = max(float(v), 0.0)
+                    try:
+                        route = random_route(road_map, lid, route_length, rng)
+                        follow_route(road_map, lid, route, 0.0)
+                    except ValueError:
+                        route = None
+                    if route is not None:
+                        params = sample_driver(rng)
+                        if not lane_changes:
+                            params = dataclasses.replace(params, speed_lane_changes=False)
+                        specs.append(VehicleSpec(route=route, lane=lid, s=float(pos), speed=v, params=params,
+                                                 length=length, width=width, height=height, behavior=behavior,
+                                                 lane_changes=lane_changes))
+                        boxes.append(box_corners(x + np.cos(h) * c, y + np.sin(h) * c, h, length, width))
+                        prev_v, prev_pos = v, pos
+            pos -= float(rng.uniform(*gap_range))
+    return specs
+
+
+def ego_box(x: float, y: float, yaw: float, grow: float = 0.0) -> Array:
+    """Corners of the ego box for a rear-axle pose, optionally grown by ``grow`` on every side."""
+    return box_corners(x + np.cos(yaw) * EGO_REAR_TO_CENTER, y + np.sin(yaw) * EGO_REAR_TO_CENTER, yaw,
+                       PACIFICA["length"] + 2 * grow, PACIFICA["width"] + 2 * grow)
+
+
+# ---------------------------------------------------------------------------- assembly
+def realise(plan: Plan, scenario_id: str, scenario_type: str, seed: int, rng: np.random.Generator) -> Scenario:
+    """Simulate the plan with the expert driver and assemble the :class:`Scenario` (unchecked)."""
+    num_steps = HISTORY_STEPS + int(round(plan.duration_s / DT)) + 1
+    road_map = plan.map
+    if plan.light_programs is not None:
+        road_map = dataclasses.replace(road_map, light_programs=plan.light_programs)
+    times = (np.arange(num_steps) - HISTORY_STEPS) * DT
+    lights = road_map.light_states(times)
+    log = simulate(road_map, plan.vehicles, plan.statics, plan.pedestrians, num_steps, lights, rng, plan.bypass)
+
+    # crop the map around everything that happens (plus a margin for the planners' look-ahead)
+    pts = [log.ego[:, :2]]
+    if len(log.vehicles):
+        pts.append(log.vehicles[log.vehicle_valid][:, :2])
+    ref_xy, ref_poses = None, None
+    ego_route = list(plan.vehicles[0].route)
+    if plan.long_tail:
+        ref_lanes, _ = follow_route(road_map, plan.reference_lanes[0], ego_route_for(road_map, plan), 0.0)
+        path = build_path(road_map, ref_lanes, "goal")
+        start = plan.reference_start if plan.reference_start is not None else log.ego[HISTORY_STEPS, :2]
+        s0, _ = project_points(path.xy, path.s, np.asarray(start)[None])
+        limit = np.interp(path.s, path.s, np.where(np.isfinite(path.speed_limit), path.speed_limit, 15.0))
+        # expert reference: the route centerline driven at the speed limit from the start point
+        t = np.arange(num_steps - HISTORY_STEPS) * DT
+        s_ref = s0[0] + np.concatenate([[0.0], np.cumsum(np.interp(s0[0] + 0 * t[1:], path.s, limit) * DT)])
+        s_ref = np.minimum(s_ref, path.length)
+        xy = path.point(s_ref)
+        ref_poses = np.column_stack([xy, path.heading_at(s_ref)])
+        ref_xy = path.xy
+        pts.append(ref_xy)
+    allpts = np.concatenate(pts)
+    margin = 60.0
+    box = (allpts[:, 0].min() - margin, allpts[:, 1].min() - margin,
+           allpts[:, 0].max() + margin, allpts[:, 1].max() + margin)
+    cropped = road_map.crop(*box, name=f"{road_map.name}@{scenario_id}")
+
+    # agents: vehicles, then static objects, then pedestrians
+    n_veh, n_st, n_ped = len(log.vehicles), len(plan.statics), len(plan.pedestrians)
+    n = n_veh + n_st + n_ped
+    states = np.zeros((n, num_steps, 5))
+    valid = np.zeros((n, num_steps), bool)
+    types = np.zeros(n, np.int64)
+    size = np.zeros((n, 3))
+    behavior = np.zeros(n, np.int64)
+    trig = np.full(n, np.nan)
+    ped_path = np.full((n, 4), np.nan)
+    cross = np.full(n, np.nan)
+    lanes: list[tuple[int, ...]] = []
+    for k in range(n_veh):
+        spec = plan.vehicles[k + 1]
+        states[k], valid[k] = log.vehicles[k], log.vehicle_valid[k]
+        types[k] = AgentType.VEHICLE
+        size[k] = (spec.length, spec.width, spec.height)
+        behavior[k] = spec.behavior
+        lanes.append(tuple(lid for lid in log.vehicle_lanes[k] if lid in cropped.lanes))
+    for m, st in enumerate(plan.statics):
+        k = n_veh + m
+        states[k, :] = (st.x, st.y, st.yaw, 0.0, 0.0)
+        valid[k] = True
+        types[k] = st.agent_type
+        size[k] = (st.length, st.width, st.height)
+        behavior[k] = st.behavior
+        lanes.append(())
+    for m, ped in enumerate(plan.pedestrians):
+        k = n_veh + n_st + m
+        states[k], valid[k] = log.pedestrians[m], log.pedestrian_valid[m]
+        types[k] = AgentType.PEDESTRIAN
+        size[k] = (ped.length, ped.width, ped.height)
+        trig[k] = ped.trigger_distance if ped.trigger_distance is not None else np.nan
+        ped_path[k] = (*ped.start, *ped.end)
+        cross[k] = float(np.linalg.norm(ped.end - ped.start) / ped.speed)
+        lanes.append(())
+    # drop vehicles that never come near (keeps logs small)
+    keep = np.ones(n, bool)
+    for k in range(n_veh):
+        if not valid[k].any():
+            keep[k] = False
+    agents = AgentTracks(ids=np.arange(1, n + 1)[keep], types=types[keep], size=size[keep], states=states[keep],
+                         valid=valid[keep], behavior=behavior[keep],
+                         lanes=tuple(ln for ln, kk in zip(lanes, keep) if kk),
+                         trigger_distance=trig[keep], ped_path=ped_path[keep], cross_time=cross[keep])
+
+    route = tuple(rb for rb in ego_route if rb in cropped.roadblocks)
+    final_lane = int(log.ego_lane_per_step[-1])
+    if plan.long_tail:
+        goal = ref_poses[-1].copy()
+        goal_lanes = tuple(lid for lid in plan.goal_lanes if lid in cropped.lanes)
+        expert_reference = ref_poses
+    else:
+        goal = log.ego[-1, :3].copy()
+        goal_lanes = tuple(lid for lid in cropped.roadblocks[cropped.lanes[final_lane].roadblock].lanes)
+        expert_reference = log.ego[HISTORY_STEPS:, :3].copy()
+    obstacles = plan.obstacle_points if plan.obstacle_points is not None else np.zeros((0, 2))
+    meta = dict(plan.meta)
+    meta["ego_lanes"] = [int(x) for x in log.ego_lanes]
+    light_groups = np.array(cropped.light_groups, dtype=np.int64)
+    cropped_lights = cropped.light_states(times) if len(light_groups) else np.zeros((num_steps, 0), np.uint8)
+    return Scenario(
+        id=scenario_id, type=scenario_type, town=plan.town, seed=seed, duration_s=plan.duration_s, map=cropped,
+        ego=log.ego, agents=agents, light_groups=light_groups, light_states=cropped_lights, route=route,
+        goal=goal, goal_lanes=goal_lanes, expert_reference=expert_reference, obstacle_points=obstacles,
+        agent_behavior=plan.agent_behavior, early_stop=plan.long_tail, meta=meta,
+    ), log
+
+
+def ego_route_for(road_map: RoadMap, plan: Plan) -> list[int]:
+    """The roadblock route the reference path follows (the ego's route, from the reference lane on)."""
+    route = list(plan.vehicles[0].route)
+    rb = road_map.lanes[plan.reference_lanes[0]].roadblock
+    return route[route.index(rb):] if rb in route else route
+
+
+# ---------------------------------------------------------------------------- checks
+def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
+    """What is wrong with the expert log: collisions, leaving the drivable area, red lights, goal."""
+    problems = []
+    ego = sc.ego
+    T = sc.num_steps
+    # Shape: (T, 4, 2) ego corners.
+    e_box = ego_box(ego[:, StateIdx.X], ego[:, StateIdx.Y], ego[:, StateIdx.YAW])
+    ag = sc.agents
+    if ag.num_agents:
+        a_box = box_corners(ag.states[..., 0], ag.states[..., 1], ag.states[..., 2],
+                            ag.size[:, None, 0], ag.size[:, None, 1])
+        hit = boxes_overlap(e_box[None], a_box) & ag.valid
+        if hit.any():
+            k, step = np.argwhere(hit)[0]
+            problems.append(f"collides with agent {int(ag.ids[k])} ({AgentType(int(ag.types[k])).name.lower()}) "
+                            f"at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
+    corners = e_box.reshape(-1, 2)
+    dist = sc.map.distance_to_drivable(corners)
+    if (dist > 0.3).any():
+        step = int(np.argmax(dist > 0.3)) // 4
+        problems.append(f"leaves the drivable area by {dist.max():.2f} m at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
+    # red lights: the ego must not enter a connector while its light is red
+    if log is not None:
+        col = {int(g): k for k, g in enumerate(sc.light_groups)}
+        lanes = log.ego_lane_per_step
+        for step in range(1, T):
+            cur, prev = int(lanes[step]), int(lanes[step - 1])
+            if cur != prev and cur in sc.map.lanes:
+                lane = sc.map.lanes[cur]
+                if lane.is_connector and lane.light_group is not None and lane.light_group in col:
+                    if sc.light_states[step - 1, col[lane.light_group]] == LightState.RED:
+                        problems.append(f"runs a red light at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
+                        break
+    if sc.early_stop:
+        ref = sc.expert_reference
+        if len(sc.obstacle_points):
+            path_s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1))])
+            if path_s[-1] > 1.0:
+                keep = np.concatenate([[True], np.diff(path_s) > 1e-6])
+                xy, s = ref[keep, :2], path_s[keep]
+                s_obs, _ = project_points(xy, s, sc.obstacle_points)
+                s_ego, _ = project_points(xy, s, ego[-1:, :2])
+                if s_ego[0] < s_obs.max() + 1.0:
+                    problems.append("does not get past the obstacles")
+        if sc.type.endswith("traffic_density"):
+            final_lane = sc.map.lane_at(ego[-1, :2], float(ego[-1, StateIdx.YAW]))
+            if final_lane not in sc.goal_lanes:
+                problems.append("does not reach the goal lane")
+    return problems
+
+
+def occupied_box(x: float, y: float, yaw: float, length: float, width: float) -> Array:
+    return box_corners(x, y, yaw, length, width)
+
+
+def polygon_of(corners: Array) -> shapely.Polygon:
+    return shapely.Polygon(corners)

@@ -1,0 +1,637 @@
+"""Bird's-eye PNG renders of a scenario: map, lights, expert ego, agents, goal, and a simulated run.
+
+Everything goes through matplotlib's object-oriented API on an Agg canvas (no pyplot, no global
+backend switch, never a window), so rendering is safe in workers and tests. Only map elements whose
+bounds meet the view are drawn, in batched collections, which keeps one render well under a second.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import shapely
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PathCollection, PolyCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import FancyArrow, Patch
+from matplotlib.path import Path as MplPath
+from matplotlib.patheffects import Stroke
+from matplotlib.patheffects import Normal as NormalEffect
+from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+from shapely.geometry.polygon import orient
+
+from sah_cli.geometry import Array, arc_length, box_corners, interpolate_heading, interpolate_polyline
+from sah_cli.scenario.scenario import Scenario
+from sah_cli.types import AgentType, Behavior, LightState, SahError, StateIdx, TurnKind
+
+# Chrysler Pacifica (nuPlan's ego): the log is rear-axle referenced.
+EGO_LENGTH = 5.176  # [m]
+EGO_WIDTH = 2.297  # [m]
+EGO_REAR_AXLE_TO_CENTER = 1.461  # [m]
+
+FIGSIZE = (8.0, 8.0)  # [in]
+DPI = 100
+
+# ------------------------------------------------------------------ palette
+BACKGROUND = "#e9e7e1"
+DRIVABLE = "#a7abb1"
+KERB = "#7c8088"
+INTERSECTION = "#979ba2"
+LANE_LINE = "#f4f4f4"
+CENTERLINE = "#ffffff"
+CROSSWALK_BASE = "#8e9299"
+CROSSWALK_STRIPE = "#f7f7f7"
+CARPARK = "#b9b2a6"
+CARPARK_HATCH = "#857d70"
+GOAL_LANE = "#2ca02c"
+EGO = "#1456d8"
+EGO_EDGE = "#0a2a6b"
+DRIVEN = "#7b1fa2"
+COLLISION = "#e00000"
+OBSTACLE = "#d00000"
+GOAL = "#ffc400"
+STOPPED_EDGE = "#d62728"
+LIGHT_COLOURS = {
+    LightState.GREEN: "#1fbf3a",
+    LightState.YELLOW: "#ffd000",
+    LightState.RED: "#e3261f",
+    LightState.UNKNOWN: "#8a8a8a",
+}
+AGENT_COLOURS = {
+    AgentType.VEHICLE: "#f28e2b",
+    AgentType.PEDESTRIAN: "#e0239b",
+    AgentType.BICYCLE: "#12b5c9",
+    AgentType.TRAFFIC_CONE: "#a3201f",
+    AgentType.BARRIER: "#8c5a3c",
+    AgentType.CZONE_SIGN: "#8c5a3c",
+    AgentType.GENERIC_OBJECT: "#6b4a36",
+}
+AGENT_LABELS = {
+    AgentType.VEHICLE: "vehicle",
+    AgentType.PEDESTRIAN: "pedestrian",
+    AgentType.BICYCLE: "bicycle",
+    AgentType.TRAFFIC_CONE: "cone",
+    AgentType.BARRIER: "barrier",
+    AgentType.CZONE_SIGN: "c-zone sign",
+    AgentType.GENERIC_OBJECT: "object",
+}
+
+ARROW_SPACING = 20.0  # [m] between direction chevrons on lane centerlines
+MOVING_SPEED = 0.3  # [m/s] agents faster than this get a velocity arrow
+HISTORY_S = 2.0  # [s] of ego history drawn
+
+# z-orders, bottom to top
+Z_DRIVABLE, Z_INTERSECTION, Z_CARPARK, Z_CROSSWALK, Z_GOAL_LANE = 1, 2, 2.5, 3, 3.5
+Z_LANE_LINES, Z_CENTERLINES, Z_LIGHTS, Z_FUTURE, Z_EXPERT, Z_DRIVEN = 4, 4.5, 5, 6, 7, 7.5
+Z_AGENTS, Z_EGO, Z_MARKERS = 8, 9, 10
+
+
+# ------------------------------------------------------------------ shapely -> matplotlib
+def _polygons(geom) -> list:
+    """The polygons of a (multi-)polygon or collection, empty ones dropped."""
+    if geom is None or geom.is_empty:
+        return []
+    if geom.geom_type == "Polygon":
+        return [geom]
+    if hasattr(geom, "geoms"):
+        return [p for g in geom.geoms for p in _polygons(g)]
+    return []
+
+
+def _poly_path(poly) -> MplPath:
+    """A compound matplotlib path of a polygon with its holes (CCW shell, CW holes: nonzero fill)."""
+    poly = orient(poly, sign=1.0)
+    rings = [np.asarray(poly.exterior.coords)[:, :2]]
+    rings += [np.asarray(r.coords)[:, :2] for r in poly.interiors]
+    verts = np.concatenate(rings)
+    codes = np.full(len(verts), MplPath.LINETO, dtype=MplPath.code_type)
+    k = 0
+    for r in rings:
+        codes[k] = MplPath.MOVETO
+        codes[k + len(r) - 1] = MplPath.CLOSEPOLY
+        k += len(r)
+    return MplPath(verts, codes)
+
+
+def _add_polys(ax, geoms: Iterable, **kw) -> PathCollection | None:
+    """Draw polygons (with holes) as one batched collection."""
+    paths = [_poly_path(p) for g in geoms for p in _polygons(g)]
+    if not paths:
+        return None
+    coll = PathCollection(paths, **kw)
+    coll.set_transform(ax.transData)
+    ax.add_collection(coll, autolim=False)
+    return coll
+
+
+def _hatch_colour(colour: str) -> dict:
+    """``hatchcolor=`` where this matplotlib has it (3.10+); older ones hatch in rcParams' colour."""
+    return {"hatchcolor": colour} if hasattr(PathCollection, "set_hatchcolor") else {}
+
+
+def _visible(polys: Iterable, view) -> list:
+    polys = list(polys)
+    if not polys:
+        return []
+    hit = shapely.intersects(np.asarray(polys, dtype=object), view)
+    return [p for p, h in zip(polys, hit) if h]
+
+
+# ------------------------------------------------------------------ helpers
+def _ego_center(ego: Array) -> Array:
+    """Box centres ``[..., 3]`` (x, y, yaw) of rear-axle ego states ``[..., >=3]``."""
+    yaw = ego[..., StateIdx.YAW]
+    out = np.stack([ego[..., StateIdx.X] + EGO_REAR_AXLE_TO_CENTER * np.cos(yaw),
+                    ego[..., StateIdx.Y] + EGO_REAR_AXLE_TO_CENTER * np.sin(yaw), yaw], -1)
+    return out
+
+
+def _view_center(scenario: Scenario) -> Array:
+    """Midpoint between the ego start and the point 40 % along the expert path."""
+    path = scenario.ego[scenario.start_index:, :2]
+    start = path[0]
+    if len(path) < 2:
+        return start.copy()
+    s = arc_length(path)
+    ahead = interpolate_polyline(path, s, 0.4 * s[-1])
+    return 0.5 * (start + ahead)
+
+
+def _chevrons(lines: list[Array], size: float) -> np.ndarray:
+    """Small direction triangles ``[K, 3, 2]`` spaced ~ARROW_SPACING along each polyline."""
+    tris = []
+    for xy in lines:
+        s = arc_length(xy)
+        if s[-1] < 2.0 * size:
+            continue
+        n = max(1, int(round(s[-1] / ARROW_SPACING)))
+        q = (np.arange(n) + 0.5) * s[-1] / n
+        p = interpolate_polyline(xy, s, q)
+        d = np.diff(xy, axis=0)
+        h = np.concatenate([np.arctan2(d[:, 1], d[:, 0]), [np.arctan2(d[-1, 1], d[-1, 0])]])
+        yaw = interpolate_heading(h, s, q)
+        c, sn = np.cos(yaw), np.sin(yaw)
+        lon = np.array([size * 0.6, -size * 0.4, -size * 0.4])
+        lat = np.array([0.0, size * 0.45, -size * 0.45])
+        x = p[:, 0, None] + c[:, None] * lon - sn[:, None] * lat
+        y = p[:, 1, None] + sn[:, None] * lon + c[:, None] * lat
+        tris.append(np.stack([x, y], -1))
+    return np.concatenate(tris) if tris else np.zeros((0, 3, 2))
+
+
+def _zebra(poly, stripe: float = 0.5, gap: float = 0.55) -> list:
+    """White bars across a crosswalk: rectangles perpendicular to its long axis, clipped to it."""
+    rect = np.asarray(poly.minimum_rotated_rectangle.exterior.coords)[:4]
+    e0, e1 = rect[1] - rect[0], rect[2] - rect[1]
+    long_axis = e0 if np.linalg.norm(e0) >= np.linalg.norm(e1) else e1
+    length = float(np.linalg.norm(long_axis))
+    if length < 1e-6:
+        return []
+    u = long_axis / length
+    v = np.array([-u[1], u[0]])
+    c = np.asarray(poly.centroid.coords[0])
+    across = float(np.abs((rect - c) @ v).max()) + 1.0
+    half = 0.5 * length + 1.0
+    bars = []
+    for a in np.arange(-half, half, stripe + gap):
+        p0 = c + u * a
+        p1 = c + u * (a + stripe)
+        bars.append(shapely.Polygon([p0 - v * across, p1 - v * across, p1 + v * across, p0 + v * across]))
+    clipped = shapely.intersection(np.asarray(bars, dtype=object), poly)
+    return [g for g in clipped if not g.is_empty]
+
+
+def _check_inputs(scenario: Scenario, step: int | None, driven, collisions):
+    t = scenario.num_steps
+    if step is None:
+        step = scenario.start_index
+    if isinstance(step, bool) or not isinstance(step, int | np.integer):
+        raise SahError(f"render: step must be an integer, got {step!r}")
+    step = int(step)
+    if not 0 <= step < t:
+        raise SahError(f"render: step {step} is out of range [0, {t - 1}] for scenario {scenario.id}")
+    if driven is not None:
+        driven = np.asarray(driven, dtype=np.float64)
+        if driven.ndim != 2 or driven.shape[1] < 2:
+            raise SahError(f"render: driven must be a [K, 2+] array, got shape {driven.shape}")
+    if collisions is not None:
+        collisions = np.asarray(collisions, dtype=np.float64).reshape(-1, 2)
+    return step, driven, collisions
+
+
+# ------------------------------------------------------------------ drawing
+def _draw_map(ax, scenario: Scenario, view, step: int, handles: dict) -> None:
+    rmap = scenario.map
+    xmin, ymin, xmax, ymax = view.bounds
+    lane_ids = rmap.lanes_in_box(xmin, ymin, xmax, ymax)
+    lanes = [rmap.lanes[i] for i in lane_ids]
+    normal = [ln for ln in lanes if not ln.is_connector]
+    connectors = [ln for ln in lanes if ln.is_connector]
+    inters = _visible(rmap.intersections.values(), view)
+    carparks = _visible(rmap.carparks, view)
+    extra = _visible(rmap.extra_drivable, view)
+    crosswalks = _visible(rmap.crosswalks, view)
+
+    # drivable area: union of the visible parts (tiny mitre buffer closes slivers between lanes)
+    parts = [ln.polygon for ln in lanes] + inters + carparks + extra
+    if parts:
+        grown = shapely.buffer(np.asarray(parts, dtype=object), 0.05, join_style="mitre")
+        area = shapely.union_all(grown).buffer(-0.05, join_style="mitre")
+        area = area.intersection(view.buffer(5.0))
+        _add_polys(ax, [area], facecolors=DRIVABLE, edgecolors=KERB, linewidths=0.9, zorder=Z_DRIVABLE)
+        handles["drivable area"] = Patch(facecolor=DRIVABLE, edgecolor=KERB, lw=0.8)
+    if inters:
+        _add_polys(ax, inters, facecolors=INTERSECTION, edgecolors="none", zorder=Z_INTERSECTION)
+        handles["intersection"] = Patch(facecolor=INTERSECTION, edgecolor="none")
+    if carparks:
+        _add_polys(ax, carparks, facecolors=CARPARK, edgecolors=CARPARK_HATCH, hatch="///",
+                   linewidths=0.6, **_hatch_colour(CARPARK_HATCH), zorder=Z_CARPARK)
+        handles["car park / PUDO"] = Patch(facecolor=CARPARK, edgecolor=CARPARK_HATCH, hatch="///", lw=0.6)
+    if crosswalks:
+        _add_polys(ax, crosswalks, facecolors=CROSSWALK_BASE, edgecolors="none", zorder=Z_CROSSWALK)
+        bars = [b for cw in crosswalks for b in _zebra(cw)]
+        _add_polys(ax, bars, facecolors=CROSSWALK_STRIPE, edgecolors="none", alpha=0.9,
+                   zorder=Z_CROSSWALK + 0.1)
+        handles["crosswalk"] = Patch(facecolor=CROSSWALK_BASE, edgecolor=CROSSWALK_STRIPE, hatch="||||",
+                                     lw=0)
+
+    goal_lanes = [rmap.lanes[i] for i in scenario.goal_lanes if i in rmap.lanes]
+    goal_lanes = [ln for ln in goal_lanes if ln.polygon.intersects(view)]
+    if goal_lanes:
+        _add_polys(ax, [ln.polygon for ln in goal_lanes], facecolors=(*_rgb(GOAL_LANE), 0.28),
+                   edgecolors=GOAL_LANE, linewidths=1.0, zorder=Z_GOAL_LANE)
+        handles["goal lane"] = Patch(facecolor=(*_rgb(GOAL_LANE), 0.28), edgecolor=GOAL_LANE)
+
+    # lane boundaries (lanes only: connectors would clutter the junction)
+    bounds = [b for ln in normal for b in (ln.left_boundary, ln.right_boundary)]
+    if bounds:
+        ax.add_collection(LineCollection(bounds, colors=LANE_LINE, linewidths=0.7, alpha=0.9,
+                                         zorder=Z_LANE_LINES), autolim=False)
+    # centerlines: dashed, connectors fainter, with direction chevrons
+    for group, alpha in ((normal, 0.55), (connectors, 0.28)):
+        if not group:
+            continue
+        lines = [ln.centerline for ln in group]
+        ax.add_collection(LineCollection(lines, colors=CENTERLINE, linewidths=0.6, alpha=alpha,
+                                         linestyles=(0, (4, 4)), zorder=Z_CENTERLINES), autolim=False)
+        tris = _chevrons(lines, size=float(np.clip((xmax - xmin) / 88.0, 0.8, 4.0)))  # 1.6 m at r=70
+        if len(tris):
+            ax.add_collection(PolyCollection(tris, facecolors=CENTERLINE, edgecolors="none",
+                                             alpha=min(1.0, alpha + 0.2), zorder=Z_CENTERLINES),
+                              autolim=False)
+    if normal or connectors:
+        handles["lane centerline"] = Line2D([], [], color="#8c9097", lw=1.0, ls=(0, (3, 2)))
+
+    # traffic lights: a dot at the start of each signalled connector, coloured by its state
+    states = scenario.light_state_at(step)
+    lit = [ln for ln in connectors if ln.light_group is not None]
+    if lit:
+        st = np.array([states.get(int(ln.light_group), LightState.UNKNOWN) for ln in lit])
+        go = np.isin(st, [LightState.GREEN, LightState.YELLOW])  # tint the movements that may go
+        if go.any():
+            ax.add_collection(LineCollection([lit[k].centerline for k in np.flatnonzero(go)],
+                                             colors=[LIGHT_COLOURS[LightState(int(st[k]))]
+                                                     for k in np.flatnonzero(go)],
+                                             linewidths=1.2, alpha=0.5, zorder=Z_CENTERLINES + 0.1),
+                              autolim=False)
+        pts, pcols = _light_dots(lit, st)
+        ax.scatter(pts[:, 0], pts[:, 1], s=30, c=pcols, edgecolors="#222222", linewidths=0.7,
+                   zorder=Z_LIGHTS)
+        for value in sorted(set(int(v) for v in st)):
+            name = LightState(value).name.lower()
+            handles[f"light {name}"] = Line2D([], [], ls="none", marker="o", ms=6,
+                                              mfc=LIGHT_COLOURS[LightState(value)], mec="#222222", mew=0.7)
+
+
+_TURN_ORDER = {TurnKind.LEFT: 0, TurnKind.UTURN: 1, TurnKind.STRAIGHT: 2, TurnKind.NONE: 2, TurnKind.RIGHT: 3}
+
+
+def _light_dots(lit: list, st: np.ndarray) -> tuple[np.ndarray, list]:
+    """Dot positions and colours: one dot per connector start; where connectors sharing a start
+    show different states, their dots are spread across the lane (left turn leftmost) like a signal head."""
+    groups: dict[tuple[int, int], list[int]] = {}
+    for k, ln in enumerate(lit):
+        key = tuple(np.round(ln.centerline[0] / 0.5).astype(int))
+        groups.setdefault(key, []).append(k)
+    pts, cols = [], []
+    for members in groups.values():
+        if len({int(st[k]) for k in members}) == 1:
+            pts.append(lit[members[0]].centerline[0])
+            cols.append(int(st[members[0]]))
+            continue
+        members = sorted(members, key=lambda k: (_TURN_ORDER.get(TurnKind(int(lit[k].turn)), 2), lit[k].id))
+        start = np.mean([lit[k].centerline[0] for k in members], axis=0)
+        d = lit[members[0]].centerline[1] - lit[members[0]].centerline[0]
+        normal = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
+        width = float(np.mean([lit[k].width for k in members]))
+        offsets = np.linspace(0.32, -0.32, len(members)) * width
+        for k, off in zip(members, offsets):
+            pts.append(start + off * normal)
+            cols.append(int(st[k]))
+    order = np.argsort(-np.asarray(cols), kind="stable")  # red first, green on top
+    return np.asarray(pts)[order], [LIGHT_COLOURS[LightState(cols[k])] for k in order]
+
+
+def _rgb(colour: str) -> tuple[float, float, float]:
+    colour = colour.lstrip("#")
+    return tuple(int(colour[k:k + 2], 16) / 255.0 for k in (0, 2, 4))  # type: ignore[return-value]
+
+
+def _darker(colour: str, f: float = 0.6) -> tuple[float, float, float]:
+    return tuple(c * f for c in _rgb(colour))  # type: ignore[return-value]
+
+
+def _draw_agents(ax, scenario: Scenario, step: int, view, handles: dict) -> None:
+    ag = scenario.agents
+    if ag.num_agents == 0:
+        return
+    xmin, ymin, xmax, ymax = view.bounds
+    margin = 10.0
+    st = ag.states[:, step]
+    valid = ag.valid[:, step].copy()
+    inside = (st[:, 0] > xmin - margin) & (st[:, 0] < xmax + margin) & \
+             (st[:, 1] > ymin - margin) & (st[:, 1] < ymax + margin)
+    valid &= inside
+    types = ag.types
+
+    # future paths (from step on) as faint lines
+    segs, seg_cols = [], []
+    for i in range(ag.num_agents):
+        if int(types[i]) not in (AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.BICYCLE):
+            continue
+        mask = ag.valid[i, step:]
+        if mask.sum() < 2:
+            continue
+        xy = ag.states[i, step:, :2][mask]
+        if np.ptp(xy, axis=0).max() < 0.5:
+            continue
+        segs.append(xy)
+        seg_cols.append(AGENT_COLOURS[AgentType(int(types[i]))])
+    if segs:
+        ax.add_collection(LineCollection(segs, colors=seg_cols, linewidths=0.9, alpha=0.45,
+                                         zorder=Z_FUTURE), autolim=False)
+        handles["agent future"] = Line2D([], [], color=AGENT_COLOURS[AgentType.VEHICLE], lw=0.9, alpha=0.6)
+
+    # faint outline at the first valid position of agents that appear later (triggered pedestrians)
+    later = ~ag.valid[:, step] & ag.valid[:, step:].any(axis=1)
+    if later.any():
+        idx = np.flatnonzero(later)
+        first = step + np.argmax(ag.valid[idx, step:], axis=1)
+        s0 = ag.states[idx, first]
+        corners = box_corners(s0[:, 0], s0[:, 1], s0[:, 2], ag.size[idx, 0], ag.size[idx, 1])
+        cols = [AGENT_COLOURS[AgentType(int(types[i]))] for i in idx]
+        ax.add_collection(PolyCollection(corners, facecolors="none", edgecolors=cols, linewidths=1.1,
+                                         linestyles=(0, (2, 1.5)), alpha=0.8, zorder=Z_AGENTS),
+                          autolim=False)
+        vru = np.isin(types[idx], [AgentType.PEDESTRIAN, AgentType.BICYCLE])
+        if vru.any():
+            ax.scatter(s0[vru, 0], s0[vru, 1], s=28, facecolors="none", edgecolors=np.array(cols)[vru],
+                       linewidths=1.0, alpha=0.8, zorder=Z_AGENTS)
+        handles["appears later"] = Patch(facecolor="none", edgecolor="#555555", ls=(0, (2, 1.5)), lw=1.0)
+
+    if not valid.any():
+        return
+    idx = np.flatnonzero(valid)
+    s = st[idx]
+    corners = box_corners(s[:, 0], s[:, 1], s[:, 2], ag.size[idx, 0], ag.size[idx, 1])
+    cols = [AGENT_COLOURS[AgentType(int(types[i]))] for i in idx]
+    stopped = (ag.behavior[idx] == Behavior.STOPPED) & (types[idx] == AgentType.VEHICLE)
+    edge = [_darker(c) for c in cols]
+    normal = ~stopped
+    if normal.any():
+        ax.add_collection(PolyCollection(corners[normal], facecolors=np.array(cols)[normal],
+                                         edgecolors=np.array(edge)[normal], linewidths=0.8,
+                                         zorder=Z_AGENTS), autolim=False)
+    if stopped.any():
+        ax.add_collection(PolyCollection(corners[stopped], facecolors=np.array(cols)[stopped],
+                                         edgecolors=STOPPED_EDGE, hatch="////", linewidths=1.6,
+                                         **_hatch_colour(STOPPED_EDGE), zorder=Z_AGENTS), autolim=False)
+        handles["stopped vehicle"] = Patch(facecolor=AGENT_COLOURS[AgentType.VEHICLE], edgecolor=STOPPED_EDGE,
+                                           hatch="////", lw=1.4)
+    # VRUs are tiny at this scale: add a dot so they stay visible
+    vru = np.isin(types[idx], [AgentType.PEDESTRIAN, AgentType.BICYCLE])
+    if vru.any():
+        ax.scatter(s[vru, 0], s[vru, 1], s=22, c=np.array(cols)[vru], edgecolors=np.array(edge)[vru],
+                   linewidths=0.6, zorder=Z_AGENTS + 0.1)
+    # static objects too: a marker keeps a 0.4 m cone visible at 140 m across
+    for at, marker in _STATIC_MARKERS.items():
+        sel = types[idx] == at
+        if sel.any():
+            ax.scatter(s[sel, 0], s[sel, 1], s=24, marker=marker, c=AGENT_COLOURS[at],
+                       edgecolors=_darker(AGENT_COLOURS[at], 0.5), linewidths=0.6, zorder=Z_AGENTS + 0.1)
+    # velocity arrows (1 s ahead) for moving agents
+    speed = np.hypot(s[:, 3], s[:, 4])
+    moving = speed > MOVING_SPEED
+    if moving.any():
+        ax.quiver(s[moving, 0], s[moving, 1], s[moving, 3], s[moving, 4], angles="xy", scale_units="xy",
+                  scale=1.0, color=np.array(edge)[moving], width=0.0028, headwidth=4.0, headlength=4.5,
+                  headaxislength=4.0, zorder=Z_AGENTS + 0.2)
+    for t in sorted(set(int(v) for v in types[idx])):
+        at = AgentType(t)
+        handles[AGENT_LABELS[at]] = Patch(facecolor=AGENT_COLOURS[at], edgecolor=_darker(AGENT_COLOURS[at]))
+
+
+_STATIC_MARKERS = {AgentType.TRAFFIC_CONE: "^", AgentType.BARRIER: "s", AgentType.CZONE_SIGN: "p",
+                   AgentType.GENERIC_OBJECT: "D"}
+
+
+def _draw_ego(ax, scenario: Scenario, step: int, handles: dict) -> None:
+    ego = scenario.ego
+    start = scenario.start_index
+    # expert path from t = 0 to the end, dashed, with a marker every second
+    path = ego[start:, :2]
+    ax.plot(path[:, 0], path[:, 1], color=EGO, lw=1.6, ls=(0, (5, 3)), alpha=0.85, zorder=Z_EXPERT,
+            solid_capstyle="round")
+    every = max(1, int(round(1.0 / scenario.dt)))
+    marks = path[every::every]
+    if len(marks):
+        ax.scatter(marks[:, 0], marks[:, 1], s=14, c="white", edgecolors=EGO, linewidths=1.1,
+                   zorder=Z_EXPERT + 0.1)
+    handles["expert path (1 s marks)"] = Line2D([], [], color=EGO, lw=1.6, ls=(0, (4, 2)), marker="o",
+                                                ms=4, mfc="white", mec=EGO)
+    # 2 s of history up to step
+    h0 = max(0, step - int(round(HISTORY_S / scenario.dt)))
+    hist = ego[h0:step + 1, :2]
+    if len(hist) >= 2:
+        ax.plot(hist[:, 0], hist[:, 1], color=EGO, lw=1.0, alpha=0.55, zorder=Z_EXPERT,
+                solid_capstyle="round")
+        handles["ego history (2 s)"] = Line2D([], [], color=EGO, lw=1.0, alpha=0.55)
+    # the box and a heading tick from its centre to the front bumper
+    cx, cy, yaw = _ego_center(ego[step])
+    corners = box_corners(cx, cy, yaw, EGO_LENGTH, EGO_WIDTH)
+    ax.add_collection(PolyCollection([corners], facecolors=EGO, edgecolors=EGO_EDGE, linewidths=1.2,
+                                     zorder=Z_EGO), autolim=False)
+    front = np.array([cx, cy]) + 0.5 * EGO_LENGTH * np.array([np.cos(yaw), np.sin(yaw)])
+    ax.plot([cx, front[0]], [cy, front[1]], color="white", lw=1.6, zorder=Z_EGO + 0.1,
+            solid_capstyle="butt")
+    handles["ego (expert)"] = Patch(facecolor=EGO, edgecolor=EGO_EDGE)
+
+
+def _draw_goal(ax, scenario: Scenario, view, handles: dict) -> None:
+    gx, gy, gyaw = (float(v) for v in scenario.goal)
+    if not np.isfinite([gx, gy, gyaw]).all() or not view.buffer(5.0).contains(shapely.Point(gx, gy)):
+        return
+    ax.add_patch(FancyArrow(gx, gy, 5.0 * np.cos(gyaw), 5.0 * np.sin(gyaw), width=0.35, head_width=1.6,
+                            head_length=1.6, length_includes_head=True, color="#1b1b1b",
+                            zorder=Z_MARKERS))
+    ax.scatter([gx], [gy], marker="*", s=260, c=GOAL, edgecolors="#1b1b1b", linewidths=1.0,
+               zorder=Z_MARKERS + 0.1)
+    handles["goal"] = Line2D([], [], ls="none", marker="*", ms=12, mfc=GOAL, mec="#1b1b1b")
+
+
+def _draw_run(ax, driven, collisions, handles: dict) -> None:
+    if driven is not None and len(driven):
+        halo = [Stroke(linewidth=4.6, foreground="white", alpha=0.85), NormalEffect()]
+        ax.plot(driven[:, 0], driven[:, 1], color=DRIVEN, lw=2.6, zorder=Z_DRIVEN, solid_capstyle="round",
+                solid_joinstyle="round", path_effects=halo)
+        handles["driven (simulated)"] = Line2D([], [], color=DRIVEN, lw=2.6)
+        if driven.shape[1] >= 3:
+            c = _ego_center(driven[-1])
+            corners = box_corners(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH)
+            ax.add_collection(PolyCollection([corners], facecolors=(*_rgb(DRIVEN), 0.25), edgecolors=DRIVEN,
+                                             linewidths=1.6, zorder=Z_DRIVEN + 0.1), autolim=False)
+    if collisions is not None and len(collisions):
+        ax.scatter(collisions[:, 0], collisions[:, 1], s=420, facecolors="none", edgecolors=COLLISION,
+                   linewidths=2.6, zorder=Z_MARKERS + 0.5)
+        ax.scatter(collisions[:, 0], collisions[:, 1], s=18, c=COLLISION, zorder=Z_MARKERS + 0.5)
+        handles["collision"] = Line2D([], [], ls="none", marker="o", ms=11, mfc="none", mec=COLLISION,
+                                      mew=2.2)
+
+
+_LEGEND_ORDER = (
+    "ego (expert)", "expert path (1 s marks)", "ego history (2 s)", "driven (simulated)", "collision",
+    "goal", "goal lane", "obstacle point",
+    "vehicle", "stopped vehicle", "pedestrian", "bicycle", "cone", "barrier", "c-zone sign", "object",
+    "appears later", "agent future", "light green", "light yellow", "light red", "light unknown",
+    "drivable area", "intersection", "crosswalk", "car park / PUDO", "lane centerline",
+)
+
+
+def _wrap_title(title: str, width: int) -> list[str]:
+    """Split a title at its '  ·  ' separators (then spaces) into lines of at most ~width chars."""
+    sep = "  ·  "
+    parts = title.split(sep)
+    lines: list[str] = []
+    for part in parts:
+        if lines and len(lines[-1]) + len(sep) + len(part) <= width:
+            lines[-1] += sep + part
+        else:
+            lines.append(part)
+    return lines[:3]
+
+
+def scenario_figure(
+    scenario: Scenario,
+    *,
+    step: int | None = None,
+    driven: np.ndarray | None = None,
+    collisions: np.ndarray | None = None,
+    title: str | None = None,
+    radius: float = 70.0,
+) -> Figure:
+    """Build the render of :func:`render_scenario` as a matplotlib ``Figure`` (Agg canvas, not saved).
+
+    Raises:
+        SahError: when ``step`` is outside the log or ``driven`` is not a ``[K, 2+]`` array.
+    """
+    step, driven, collisions = _check_inputs(scenario, step, driven, collisions)
+    if not radius > 0:
+        raise SahError(f"render: radius must be positive, got {radius}")
+
+    fig = Figure(figsize=FIGSIZE, dpi=DPI, facecolor="white")
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.085, 0.15, 0.89, 0.75))
+    ax.set_facecolor(BACKGROUND)
+    centre = _view_center(scenario)
+    xmin, xmax = centre[0] - radius, centre[0] + radius
+    ymin, ymax = centre[1] - radius, centre[1] + radius
+    view = shapely.box(xmin, ymin, xmax, ymax)
+
+    handles: dict = {}
+    _draw_map(ax, scenario, view, step, handles)
+    _draw_agents(ax, scenario, step, view, handles)
+    if len(scenario.obstacle_points):
+        pts = scenario.obstacle_points
+        ax.scatter(pts[:, 0], pts[:, 1], marker="x", s=80, c=OBSTACLE, linewidths=1.8, alpha=0.9,
+                   zorder=Z_AGENTS - 0.5)
+        handles["obstacle point"] = Line2D([], [], ls="none", marker="x", ms=8, mec=OBSTACLE, mew=2.0)
+    _draw_goal(ax, scenario, view, handles)
+    _draw_run(ax, driven, collisions, handles)
+    _draw_ego(ax, scenario, step, handles)
+
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal", adjustable="box")
+    ax.ticklabel_format(useOffset=False, style="plain")
+    ax.tick_params(labelsize=7.5, length=3, color="#777777")
+    for spine in ax.spines.values():
+        spine.set_edgecolor("#777777")
+    ax.set_xlabel("x [m]", fontsize=8.5)
+    ax.set_ylabel("y [m]", fontsize=8.5)
+
+    if title is None:
+        title = f"{scenario.id}  ·  {scenario.type}  ·  {scenario.town}"
+    t_rel = (step - scenario.start_index) * scenario.dt
+    n_vis = int(scenario.agents.valid[:, step].sum()) if scenario.agents.num_agents else 0
+    sub = (f"t = {t_rel:+.1f} s (step {step}/{scenario.num_steps - 1})  ·  {n_vis} agents  ·  "
+           f"map {scenario.map.name}  ·  behaviour {Behavior(int(scenario.agent_behavior)).name.lower()}")
+    lines = _wrap_title(title, 88)
+    fig.text(0.5, 0.988, "\n".join(lines), ha="center", va="top", fontsize=11.5, weight="bold",
+             linespacing=1.25)
+    fig.text(0.5, 0.988 - 0.027 * len(lines) - 0.004, sub, ha="center", va="top", fontsize=8.5,
+             color="#444444")
+
+    bar = max(5.0, float(round(radius * 2.0 / 7.0 / 10.0) * 10.0))  # ~1/7 of the view, 20 m at r=70
+    ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", "lower left", pad=0.5, borderpad=0.6,
+                                  sep=3, frameon=True, size_vertical=radius / 140.0, color="#222222",
+                                  fontproperties={"size": 8}))
+    if handles:
+        rank = {k: i for i, k in enumerate(_LEGEND_ORDER)}
+        keys = sorted(handles, key=lambda k: rank.get(k, len(rank)))
+        fig.legend([handles[k] for k in keys], keys, loc="lower center",
+                   bbox_to_anchor=(0.53, 0.0), ncol=5, fontsize=7.5, frameon=False, handlelength=2.2,
+                   columnspacing=1.2, handletextpad=0.5, borderaxespad=0.4)
+    return fig
+
+
+def render_scenario(
+    scenario: Scenario,
+    path: Path,
+    *,
+    step: int | None = None,
+    driven: np.ndarray | None = None,
+    collisions: np.ndarray | None = None,
+    title: str | None = None,
+    radius: float = 70.0,
+) -> Path:
+    """Write a bird's-eye PNG of ``scenario`` at log index ``step`` (default: the start, t = 0).
+
+    Args:
+        scenario: the scenario to draw.
+        path: output PNG path (parent folders are created).
+        step: log index of the agents, lights and ego box (``0 .. num_steps - 1``).
+        driven: optional ``[K, 2+]`` simulated ego rear-axle path (x, y[, yaw, ...]) drawn over the
+            expert path; with a yaw column its last pose is drawn as an outlined box.
+        collisions: optional ``[M, 2]`` collision points, drawn as big red circles.
+        title: figure title (default: id, type and town).
+        radius: half-width of the square view [m].
+    Returns:
+        ``path``.
+    Raises:
+        SahError: when ``step`` is out of range or an option is malformed.
+    """
+    fig = scenario_figure(scenario, step=step, driven=driven, collisions=collisions, title=title,
+                          radius=radius)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png", dpi=DPI, facecolor=fig.get_facecolor())
+    return path
+
+
+def render_many(scenarios: Iterable[Scenario], out_dir: Path, **kwargs) -> list[Path]:
+    """Render each scenario to ``<out_dir>/<id with '/' replaced by '__'>.png``; returns the paths."""
+    out_dir = Path(out_dir)
+    return [render_scenario(sc, out_dir / f"{sc.id.replace('/', '__')}.png", **kwargs) for sc in scenarios]
