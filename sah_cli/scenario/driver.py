@@ -29,6 +29,7 @@ from sah_cli.types import EGO_STATE_DIM, Behavior, LightState, StateIdx
 DT = 0.1
 REAR_FRAC = 0.218  # rear bumper -> rear axle, as a fraction of the length (Pacifica 1.127 / 5.176)
 CENTER_FRAC = 0.282  # rear axle -> box centre, as a fraction of the length (Pacifica 1.461 / 5.176)
+BLOCKING_LATERAL = 1.45  # [m] an object nearer than this to a lane centreline blocks the lane
 PACIFICA = dict(length=5.176, width=2.297, height=1.777, wheelbase=3.089)
 
 
@@ -122,6 +123,7 @@ class BypassSpec:
     offset: float  # lateral offset of the pass [m], positive = left of travel
     side_lanes: tuple[int, ...] = ()  # lanes the pass occupies (neighbour or oncoming lanes)
     margin: float = 3.0  # [m] clearance before and after the obstacles
+    pedestrians: tuple[int, ...] = ()  # pedestrians inside the obstacle zone (a construction worker)
 
 
 @dataclass
@@ -261,7 +263,7 @@ class ExpertWorld:
 
     def _envelope(self, veh: _Veh) -> Array:
         """Speed envelope [M] along the path: limit x factor, curvature, braking ahead (cached)."""
-        key = (id(veh.path), veh.spec.params)
+        key = (veh.path, veh.spec.params)  # the key holds the path, so its identity is never reused
         if key not in self._env_cache:
             self._env_cache[key] = self._compute_envelope(veh)
         return self._env_cache[key]
@@ -289,8 +291,8 @@ class ExpertWorld:
                 if not lane.polygon.intersects(poly):
                     continue
                 s, lat = project_points(lane.centerline, lane.s, corners)
-                # only objects that reach into the lane's swept corridor block it
-                if np.min(np.abs(lat)) > lane.width / 2 + 0.3 and np.sign(lat).min() == np.sign(lat).max():
+                # an object blocks a lane when a car cannot squeeze past it inside the lane
+                if np.min(np.abs(lat)) > BLOCKING_LATERAL and np.sign(lat).min() == np.sign(lat).max():
                     continue
                 occ.append((lid, float(s.min()), k))
         return occ
@@ -361,7 +363,7 @@ class ExpertWorld:
         horizon = veh.s + max(80.0, veh.v * 6.0)
         bypassed = set()
         if veh.spec.is_ego and self.bypass is not None and self.bypass_accepted:
-            bypassed = {-1 - k for k in self.bypass.obstacles}
+            bypassed = {-1 - k for k in self.bypass.obstacles} | {-1000 - m for m in self.bypass.pedestrians}
         by_lane = occ.by_lane if isinstance(occ, _Occ) else _Occ(occ).by_lane
         entries = []
         for lane, off in veh.path.lane_start.items():
@@ -382,6 +384,19 @@ class ExpertWorld:
                     best_gap, best_v = gap, v
             elif gap < best_gap:
                 best_gap, best_v = gap, 0.0
+        if bypassed and abs(self._bypass_offset(veh.s + veh.v)) > 0.3:
+            # while passing through a same-direction side lane, also follow its traffic
+            for sl in self.bypass.side_lanes:
+                side = self.map.lanes[sl]
+                if abs(wrap_angle(side.headings[0] - self.map.lanes[veh.path.lanes[0]].headings[0])) > 1.5:
+                    continue
+                s_side, _ = project_points(side.centerline, side.s, np.array([[veh.x, veh.y]]))
+                for lane_o, s_in, v, back, owner, kind in by_lane.get(sl, ()):
+                    if owner == i or kind != "veh" or s_in <= s_side[0]:
+                        continue
+                    gap = s_in - back - (s_side[0] + veh.front)
+                    if gap < best_gap:
+                        best_gap, best_v = gap, v
         # traffic lights, blocked junction exits, conflicting traffic in the junction
         stop = self._stop_line(i, veh, step)
         if stop is not None and stop - s_front < best_gap:
@@ -465,11 +480,10 @@ class ExpertWorld:
         if lane.is_connector:
             return
         s_in = veh.s - veh.path.lane_start[lane_id]
-        if s_in > lane.length - 8.0:
+        need = self._changes_needed(spec, lane_id) > 0
+        # no lane change right before a junction, unless the route needs it (then even from standstill)
+        if s_in > lane.length - (1.0 if need else 8.0):
             return
-        remaining = veh.path.length - veh.s if veh.path.end_kind == "blocked" else 1e9
-        in_target = not spec.target_lanes or any(ln in spec.target_lanes for ln in veh.path.lanes)
-        need = remaining < 250.0 or (spec.is_ego and not in_target)
         if not need and not (spec.params.speed_lane_changes and not spec.is_ego):
             return
         gap, v_lead = self._lead(i, veh, occ, t, step)
@@ -482,11 +496,9 @@ class ExpertWorld:
             new_path = self._route_path(spec, side)
             if new_path is None:
                 continue
-            lanes, kind = new_path.lanes, new_path.end_kind
+            lanes = new_path.lanes
             s_new, lat = project_points(new_path.xy, new_path.s, np.array([[veh.x, veh.y]]))
             s_new = float(s_new[0])
-            new_remaining = new_path.length - s_new if kind == "blocked" else 1e9
-            gets_target = spec.target_lanes and any(ln in spec.target_lanes for ln in lanes)
             # incentive: own acceleration gain, politeness towards the new follower, route urgency
             tmp = _Veh(spec=spec, path=new_path, s=s_new, v=veh.v, index=i)
             gap_n, v_n = self._lead(i, tmp, occ, t, step)
@@ -508,11 +520,12 @@ class ExpertWorld:
             if not safe or not self._predict_clear(i, new_path, s_new, float(lat[0]), spec.params.lc_duration):
                 continue
             incentive = a_new - a_cur + spec.params.politeness * (a_f_new - a_f_old)
-            if need and new_remaining > remaining + 1.0:
-                incentive += 3.0
-            if spec.is_ego and spec.target_lanes and not in_target and gets_target:
-                incentive += 3.0
-            if new_remaining < remaining - 1.0 or (spec.is_ego and in_target and not gets_target):
+            n_cur, n_new = self._changes_needed(spec, lane_id), self._changes_needed(spec, side)
+            if n_new < n_cur:
+                # a mandatory change (route or goal lane): taken whenever it is safe, i.e. the new
+                # lead needs no more than comfortable braking
+                incentive = 3.0 if a_new > -spec.params.b_comf * 1.2 else -1.0
+            elif n_new > n_cur:
                 incentive -= 5.0
             if incentive > spec.params.lc_threshold and (best is None or incentive > best[0]):
                 best = (incentive, new_path, s_new, float(lat[0]), lanes[0])
@@ -544,6 +557,36 @@ class ExpertWorld:
                 self._path_cache[key] = build_path(self.map, lanes, kind)
         return self._path_cache[key]
 
+    def _changes_needed(self, spec: VehicleSpec, lane: int) -> int:
+        """Lane changes from ``lane`` to a lane of the same roadblock from which the route goes on
+        (and, with ``target_lanes``, reaches one of them); 0 when ``lane`` itself is fine."""
+        key = ("need", tuple(spec.route), spec.target_lanes, lane)
+        if key in self._path_cache:
+            return self._path_cache[key]
+
+        def good(lid: int) -> bool:
+            path = self._route_path(spec, lid)
+            if path is None:
+                return False
+            if spec.target_lanes and not any(x in spec.target_lanes for x in path.lanes):
+                return False
+            return path.end_kind != "blocked" or len(path.lanes) > 1
+        frontier, seen, depth = [lane], {lane}, 0
+        result = 9
+        while frontier and depth < 6:
+            if any(good(x) for x in frontier):
+                result = depth
+                break
+            nxt = []
+            for x in frontier:
+                for nb in (self.map.lanes[x].left, self.map.lanes[x].right):
+                    if nb is not None and nb not in seen:
+                        seen.add(nb)
+                        nxt.append(nb)
+            frontier, depth = nxt, depth + 1
+        self._path_cache[key] = result
+        return result
+
     def _follower(self, i: int, path: LanePath, s: float, occ: list[tuple]) -> tuple[float, int] | None:
         best = None
         veh_back = self.vehs[i].back
@@ -560,22 +603,38 @@ class ExpertWorld:
 
     def _predict_clear(self, i: int, new_path: LanePath, s_new: float, d0: float, duration: float,
                        margin: float = 0.8) -> bool:
-        """Constant-speed prediction of everyone over the manoeuvre: no box comes within ``margin``."""
+        """Constant-speed prediction of everyone over a lane change: no box comes within ``margin``."""
         veh = self.vehs[i]
         ts = np.arange(0.5, duration + 1.01, 0.5)
-        u = np.clip(ts / duration, 0, 1)
         s_i = s_new + veh.v * ts
         xy = new_path.point(s_i)
         h = new_path.heading_at(s_i)
-        d = d0 * (1.0 - smoothstep5(u))
-        xi = xy[:, 0] - np.sin(h) * d + np.cos(h) * CENTER_FRAC * veh.spec.length
-        yi = xy[:, 1] + np.cos(h) * d + np.sin(h) * CENTER_FRAC * veh.spec.length
-        # Shape: (K, 4, 2) the ego's inflated boxes over the prediction horizon.
-        ego_box = box_corners(xi, yi, h, veh.spec.length + 2 * margin, veh.spec.width + 2 * margin)
-        reach = veh.v * ts[-1] + 60.0
+        d = d0 * (1.0 - smoothstep5(np.clip(ts / duration, 0, 1)))
+        xy = xy + d[:, None] * np.stack([-np.sin(h), np.cos(h)], -1)
+        return self._clear_of_others(i, ts, xy, h, margin)
+
+    def _clear_of_others(self, i: int, ts: Array, xy: Array, h: Array, margin: float) -> bool:
+        """Whether the predicted rear-axle poses (``xy`` [K, 2], ``h`` [K] at times ``ts``) of vehicle
+        ``i`` keep ``margin`` metres from every other road user predicted at constant speed along its
+        path. Followers behind ``i`` on its own path are left out (they react to it)."""
+        veh = self.vehs[i]
+        c = CENTER_FRAC * veh.spec.length
+        # Shape: (K, 4, 2) the inflated boxes over the prediction horizon.
+        own = box_corners(xy[:, 0] + np.cos(h) * c, xy[:, 1] + np.sin(h) * c, h,
+                          veh.spec.length + 2 * margin, veh.spec.width + 2 * margin)
+        reach = float(np.max(np.hypot(xy[:, 0] - veh.x, xy[:, 1] - veh.y))) + 80.0
         boxes = []
         for j, vj in enumerate(self.vehs):
             if j == i or not vj.valid or np.hypot(vj.x - veh.x, vj.y - veh.y) > reach:
+                continue
+            lane_j = vj.path.lane_at(vj.s)
+            pos = self._pos_on(veh.path, lane_j, vj.s - vj.path.lane_start[lane_j])
+            if pos is not None and pos < veh.s and not vj.changing(ts[0]):
+                continue
+            # side-lane traffic far enough behind brakes for the manoeuvre (it sees the ego in its lane)
+            s_proj, lat = project_points(veh.path.xy, veh.path.s, np.array([[vj.x, vj.y]]))
+            heading_gap = abs(wrap_angle(vj.yaw - veh.yaw))
+            if heading_gap < 0.5 and s_proj[0] + vj.front + vj.v * 1.2 + 6.0 < veh.s - veh.back:
                 continue
             sj = vj.s + vj.v * ts
             pj = vj.path.point(sj)
@@ -583,13 +642,14 @@ class ExpertWorld:
             cj = CENTER_FRAC * vj.spec.length
             boxes.append(box_corners(pj[:, 0] + np.cos(hj) * cj, pj[:, 1] + np.sin(hj) * cj, hj,
                                      vj.spec.length, vj.spec.width))
-        for st in self.statics:
-            if np.hypot(st.x - veh.x, st.y - veh.y) < reach:
+        bypassed = set(self.bypass.obstacles) if (veh.spec.is_ego and self.bypass is not None) else set()
+        for k, st in enumerate(self.statics):
+            if k not in bypassed and np.hypot(st.x - veh.x, st.y - veh.y) < reach:
                 boxes.append(np.repeat(box_corners(st.x, st.y, st.yaw, st.length, st.width)[None], len(ts), 0))
         if not boxes:
             return True
         # Shape: (J, K, 4, 2) against (1, K, 4, 2).
-        return not boxes_overlap(ego_box[None], np.stack(boxes)).any()
+        return not boxes_overlap(own[None], np.stack(boxes)).any()
 
     def _plan_bypass(self, veh: _Veh) -> None:
         """Lay out the ego's pass of its obstacles once they are within 70 m, then wait for a gap."""
@@ -635,20 +695,20 @@ class ExpertWorld:
                 self.bypass_accepted = True
 
     def _bypass_clear(self, veh: _Veh) -> bool:
-        """Nobody on the side lanes reaches the pass zone while the ego is in it (plus 3 s)."""
+        """The pass is clear when nobody predicted at constant speed comes near the ego while it
+        accelerates through the planned pass (plus 2 s)."""
         s0, s1, s2, s3 = self.bypass_plan
-        v_pass = max(veh.v, 4.0)
-        t_end = (s3 - veh.s) / v_pass + 3.0
-        zone = shapely.LineString(veh.path.point(np.linspace(s0, s3, 40))).buffer(
-            abs(self.bypass.offset) + 3.0)
-        ts = np.arange(0.0, t_end + 0.01, 0.5)
-        for vj in self.vehs:
-            if vj.spec.is_ego or not vj.valid:
-                continue
-            pts = vj.path.point(vj.s + vj.v * ts)
-            if shapely.intersects(zone, shapely.points(pts)).any():
-                return False
-        return True
+        a, v_max = veh.spec.params.a_max, max(self._v0(veh), 4.0)
+        ts = np.arange(0.5, 30.01, 0.5)
+        v = np.minimum(veh.v + a * ts, v_max)
+        s = veh.s + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * 0.5)]) + veh.v * 0.5
+        k_end = int(np.searchsorted(s, s3)) + 4
+        ts, s = ts[:k_end], s[:k_end]
+        xy = veh.path.point(s)
+        h = veh.path.heading_at(s)
+        d = self._bypass_offset(s)
+        xy = xy + d[:, None] * np.stack([-np.sin(h), np.cos(h)], -1)
+        return self._clear_of_others(veh.index, ts, xy, h, margin=1.0)
 
     def _idm_params(self, veh: _Veh) -> dict:
         p = veh.spec.params

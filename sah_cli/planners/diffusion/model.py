@@ -179,9 +179,8 @@ class DiffusionProposalModel(nn.Module):
         self.time_mlp = _mlp(d, d)
         self.time_proj = nn.Linear(2 * d, d)
         rope = RotaryEncoding(d, cfg.history_frames + cfg.future_poses)
-        self.layers = nn.ModuleList(
-            SelfAttentionLayer(d, cfg.num_heads, cfg.ffn_dim, cfg.dropout, rope) for _ in range(cfg.num_layers)
-        )
+        self.layers = nn.ModuleList(SelfAttentionLayer(d, cfg.num_heads, cfg.ffn_dim, cfg.dropout, rope)
+                                    for _ in range(cfg.num_layers))
         self.decoder = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 3))
         self.apply(self._init_weights)
 

@@ -26,8 +26,10 @@ from sah_cli.planners.diffusion.schedule import NoiseSchedule
 VERLET_SCALE = 4.0
 #: Spacing of the 16 predicted poses [s].
 FUTURE_DT_S = 0.5
-#: DDIM steps used when a caller does not say (N = 256, d = 16: about 190 ms on 2 CPU threads).
-DEFAULT_STEPS = 10
+#: DDIM steps used when a caller does not say. Measured (bench/diffusion_bench.py, d = 16, 2 threads):
+#: about 45-60 ms per step at N = 256, so 5 steps (~250-330 ms) is the most that fits the 400 ms budget
+#: with margin; 10 steps (~450-600 ms) does not.
+DEFAULT_STEPS = 5
 HEADING = 2
 
 TensorOrArray = torch.Tensor | npt.NDArray[np.float64]

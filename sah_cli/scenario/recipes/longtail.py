@@ -47,7 +47,7 @@ def _straight_run(m, lane: int, need: float) -> bool:
     return m.lanes[lane].length >= need
 
 
-def _obstacle_setup(rng, town: str, side: str, min_len: float = 130.0):
+def _obstacle_setup(rng, town: str, side: str, min_len: float = 100.0):
     """Pick an ego lane with a free side lane: ``side`` = 'neighbour' (same direction) or 'oncoming'."""
     m = town_map(town, int(rng.integers(1 << 30)))
     cands = []
@@ -79,7 +79,7 @@ def _ego_and_obstacle_positions(rng, m, lane: int, obstacle_span: float) -> tupl
     return s_ego, speed, s_ego + s_first
 
 
-def _side_offset(m, lane: int, corners_list, toward_left: bool, clearance: float = 0.9) -> float:
+def _side_offset(m, lane: int, corners_list, toward_left: bool, clearance: float = 0.7) -> float:
     """Lateral offset that keeps the ego box ``clearance`` metres off every obstacle (signed)."""
     ln = m.lanes[lane]
     lat_all = np.concatenate([project_points(ln.centerline, ln.s, c)[1] for c in corners_list])
@@ -110,7 +110,7 @@ def construction_zone(rng, town):
     plan = _plan_base(m, town, lane, s_ego, speed, rng)
     cones = []
     if layout == "ring":
-        r = float(rng.uniform(1.4, 1.8))
+        r = float(rng.uniform(1.0, 1.3))
         sc = s0 + r
         for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
             cones.append(lane_point(m, lane, sc + r * np.cos(a), r * np.sin(a))[:2])
@@ -129,7 +129,8 @@ def construction_zone(rng, town):
     corners = [box_corners(st.x, st.y, st.yaw, st.length, st.width) for st in plan.statics]
     corners.append(box_corners(wx, wy, 0.0, 2.0, 2.0))  # the worker's walking area
     off = _side_offset(m, lane, corners, _offside_is_left(m))
-    plan.bypass = BypassSpec(obstacles=tuple(range(len(plan.statics))), offset=off, side_lanes=(side_lane,))
+    plan.bypass = BypassSpec(obstacles=tuple(range(len(plan.statics))), offset=off, side_lanes=(side_lane,),
+                             pedestrians=(0,))
     plan.obstacle_points = np.array(cones)
     plan.meta = {"layout": layout, "cones": len(cones), "pass_through": side}
     if side == "neighbour" and rng.random() < 0.5:
@@ -154,16 +155,17 @@ def accident_zone(rng, town):
     s_ego, speed, s0 = _ego_and_obstacle_positions(rng, m, lane, 6.0 * n)
     plan = _plan_base(m, town, lane, s_ego, speed, rng)
     s = s0
-    yaw_rel = float(rng.uniform(-0.5, 0.5))
+    sign = float(rng.choice([-1.0, 1.0]))
     pts = []
     for k in range(n):
         length, width, height = vehicle_size(rng)
-        if k > 0:
-            # crashed orientations: consecutive cars differ by 23-60 degrees (kept inside lane + 0.5 m)
-            yaw_rel = float(np.clip(yaw_rel + rng.choice([-1, 1]) * np.radians(rng.uniform(23, 60)), -0.75, 0.75))
+        # crashed orientations: alternating yaws of 12-26 degrees off the lane, so consecutive cars
+        # differ by 24-52 degrees and the wreck stays passable within the neighbour lane
+        yaw_rel = sign * float(np.radians(rng.uniform(12.0, 26.0)))
+        sign = -sign
         half_len = 0.5 * (abs(np.cos(yaw_rel)) * length + abs(np.sin(yaw_rel)) * width)
         s += half_len
-        x, y, h = lane_point(m, lane, s, float(rng.uniform(-0.4, 0.4)))
+        x, y, h = lane_point(m, lane, s, float(rng.uniform(-0.25, 0.25)))
         plan.statics.append(StaticSpec(x, y, h + yaw_rel, length, width, height, AgentType.VEHICLE))
         pts.append((x, y))
         s += half_len + float(rng.uniform(3.2, 5.6)) - 2.0
@@ -183,7 +185,7 @@ def jaywalker(rng, town):
     cands = []
     for lid in sorted(m.lanes):
         ln = m.lanes[lid]
-        if ln.is_connector or ln.length < 140 or np.abs(np.diff(np.unwrap(ln.headings))).sum() > 0.35:
+        if ln.is_connector or ln.length < 110 or np.abs(np.diff(np.unwrap(ln.headings))).sum() > 0.35:
             continue
         near = ln.left if m.left_hand else ln.right  # nearside neighbour, where the bus stands
         if use_bus and near is None:
@@ -192,7 +194,7 @@ def jaywalker(rng, town):
     lane, near = _pick(rng, cands)
     ln = m.lanes[lane]
     speed = float(ln.speed_limit * rng.uniform(0.6, 0.85))
-    ahead = float(rng.uniform(45.0, 60.0))
+    ahead = float(rng.uniform(30.0, 55.0))
     s_cross = 2.0 + 2.0 * speed + ahead
     if s_cross + 40 > ln.length:
         raise RecipeRejected("lane too short")
@@ -256,7 +258,7 @@ def nudge(rng, town):
 
 
 def overtake(rng, town):
-    m, lane, onc = _obstacle_setup(rng, town, "oncoming", min_len=150.0)
+    m, lane, onc = _obstacle_setup(rng, town, "oncoming", min_len=100.0)
     s_ego, speed, s0 = _ego_and_obstacle_positions(rng, m, lane, 6.0)
     plan = _plan_base(m, town, lane, s_ego, speed, rng)
     length, width, height = vehicle_size(rng)

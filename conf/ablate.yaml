@@ -1,0 +1,2 @@
+# `sah ablate` (not implemented yet)
+seed: 0

@@ -1,0 +1,2 @@
+# `sah profile` (not implemented yet)
+seed: 0

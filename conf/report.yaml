@@ -1,0 +1,2 @@
+# `sah report` (not implemented yet)
+seed: 0

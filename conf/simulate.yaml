@@ -1,0 +1,2 @@
+# `sah simulate` (not implemented yet)
+seed: 0

@@ -1,0 +1,2 @@
+# `sah study` (not implemented yet)
+seed: 0

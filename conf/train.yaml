@@ -1,0 +1,2 @@
+# `sah train` (not implemented yet)
+seed: 0

@@ -1,0 +1,126 @@
+"""The ``sah`` command line: one argparse front end, one Hydra-composed config per subcommand.
+
+Every subcommand takes Hydra ``key=value`` overrides and ``--out DIR``. Configs are composed with
+Hydra's compose API from the packaged ``conf/`` folder, so ``sah`` works from any directory.
+Errors caused by input print one line and exit 2; there are no tracebacks for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from sah_cli.types import SahError
+
+#: Subcommands and the issue that builds each one (for "not implemented yet").
+COMMANDS: dict[str, str] = {
+    "train": "train the diffusion proposal model",
+    "simulate": "closed-loop simulation of a split with a planner",
+    "ablate": "all ablation variants of SAH-Drive on a split, as one table",
+    "study": "model-size / dataset-size studies (Tables 4 and 5 of the paper)",
+    "profile": "per-frame runtime, PDM-Closed vs SAH-Drive",
+    "report": "tables (CSV + Markdown) and plots from run folders",
+    "scenarios": "list and render the scenarios of a split",
+}
+PENDING = {
+    "train": "the diffusion model issue",
+    "simulate": "the closed-loop simulation issue",
+    "ablate": "the SAH-Drive planner",
+    "study": "the SAH-Drive planner",
+    "profile": "the SAH-Drive planner",
+    "report": "the closed-loop simulation issue",
+}
+
+
+def conf_dir() -> Path:
+    """The packaged Hydra config folder (``conf/`` in a checkout, ``sah_cli/conf`` when installed)."""
+    import sah_cli.conf
+
+    return Path(sah_cli.conf.__file__).resolve().parent
+
+
+def compose(config_name: str, overrides: list[str]):
+    """Compose ``conf/<config_name>.yaml`` with ``overrides``; bad overrides become SahError."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.errors import ConfigCompositionException, MissingConfigException, OverrideParseException
+
+    for ov in overrides:
+        if "=" not in ov:
+            raise SahError(f"'{ov}' is not an override; write key=value (e.g. split.per_type=5)")
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            return hydra_compose(config_name=config_name, overrides=overrides)
+    except MissingConfigException as exc:
+        found = re.search(r"Could not find '([^'/]+)/", str(exc))
+        group = found.group(1) if found else ""
+        options = sorted(p.stem for p in (conf_dir() / group).glob("*.yaml")) if group else []
+        bad = next((ov.split("=", 1)[1] for ov in overrides if ov.split("=", 1)[0].lstrip("+") == group), "?")
+        if options:
+            raise SahError(f"unknown {group} '{bad}'; valid: {', '.join(options)}") from None
+        raise SahError(str(exc).splitlines()[0]) from None
+    except (ConfigCompositionException, OverrideParseException) as exc:
+        raise SahError(str(exc).splitlines()[0]) from None
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sah", description="SAH-Drive re-implementation: train, simulate, ablate, study, profile, report.",
+        epilog="Every subcommand takes Hydra key=value overrides, e.g. `sah scenarios --split val14 "
+               "split.per_type=2`.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, text in COMMANDS.items():
+        sp = sub.add_parser(name, help=text, description=text)
+        sp.add_argument("overrides", nargs="*", help="Hydra overrides key=value")
+        sp.add_argument("--out", type=Path, default=None, help="run folder (default outputs/<command>/<time>)")
+        if name in ("scenarios", "simulate", "ablate"):
+            sp.add_argument("--split", default=None, help="benchmark split (interplan, val14, test14-random, ...)")
+        if name == "scenarios":
+            sp.add_argument("--limit", type=int, default=None, help="list at most N scenarios")
+            sp.add_argument("--per-type", type=int, default=None, help="list at most N scenarios per type")
+            sp.add_argument("--format", choices=("table", "csv"), default=None, help="output format")
+            sp.add_argument("--render", type=Path, default=None, help="write one PNG per listed scenario here")
+            sp.add_argument("--workers", type=int, default=None, help="generation processes")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command is None:
+        _parser().print_help()
+        return 0
+    runner: dict[str, Callable] = {"scenarios": _run_scenarios}
+    try:
+        if args.command not in runner:
+            raise SahError(f"sah {args.command}: not implemented yet (comes with {PENDING[args.command]})")
+        return runner[args.command](args)
+    except SahError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _run_scenarios(args) -> int:
+    from sah_cli.cli.scenarios import run_scenarios
+
+    overrides = list(args.overrides)
+    if args.split is not None:
+        overrides.insert(0, f"split={args.split}")
+    for flag, key in (("limit", "split.limit"), ("per_type", "per_type"), ("format", "format"),
+                      ("workers", "workers")):
+        value = getattr(args, flag)
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    if args.render is not None:
+        overrides.append(f"render={args.render.resolve()}")
+    cfg = compose("scenarios", overrides)
+    return run_scenarios(cfg)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""Splits: which scenarios (type, seed) make up a benchmark split, generation in a process pool,
+and the on-disk cache (one MCAP per scenario, plus an index with the listing columns).
+
+The cache lives in ``<cache_dir>/<split>/`` and is keyed by :data:`GENERATOR_VERSION`: a cache
+written by another generator version is regenerated, never reused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from sah_cli.scenario.io import load_scenario, read_metadata, save_scenario
+from sah_cli.scenario.recipes import ALL_TYPES, GENERATOR_VERSION, generate
+from sah_cli.scenario.scenario import Scenario
+from sah_cli.types import LONG_TAIL_TYPES, NUPLAN_TYPES, SahError
+
+INDEX_NAME = "index.json"
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """A benchmark split: ``per_type`` scenarios of each of ``types``, seeds from ``seed_base``."""
+
+    name: str
+    types: tuple[str, ...]
+    per_type: int
+    seed_base: int
+
+    def __post_init__(self) -> None:
+        if self.per_type < 1:
+            raise SahError(f"split {self.name}: per_type must be >= 1, got {self.per_type}")
+        bad = [t for t in self.types if t not in ALL_TYPES]
+        if bad:
+            raise SahError(f"split {self.name}: unknown scenario type(s) {', '.join(bad)}; "
+                           f"valid types: {', '.join(ALL_TYPES)}")
+
+    def entries(self) -> list[tuple[str, str, int]]:
+        """(scenario id, type, seed) of every scenario, ordered by type then index."""
+        out = []
+        for t in self.types:
+            for k in range(self.per_type):
+                # seeds are disjoint between splits (seed_base differs by 100,000) and between types
+                seed = self.seed_base + ALL_TYPES.index(t) * 1000 + k
+                out.append((f"{self.name}/{t}/{k:03d}", t, seed))
+        return out
+
+
+#: The built-in benchmark splits (DESIGN.md section 2). test14-hard is mined from the pool by
+#: PDM-Closed (not available yet).
+SPLITS: dict[str, SplitSpec] = {
+    "interplan": SplitSpec("interplan", LONG_TAIL_TYPES, 10, 100_000),
+    "val14": SplitSpec("val14", NUPLAN_TYPES, 20, 200_000),
+    "test14-random": SplitSpec("test14-random", NUPLAN_TYPES, 20, 300_000),
+    "test14-hard-pool": SplitSpec("test14-hard-pool", NUPLAN_TYPES, 100, 400_000),
+}
+NOT_YET = {"test14-hard": "test14-hard is mined from test14-hard-pool by PDM-Closed, which is not implemented yet"}
+
+
+def split_spec(name: str, per_type: int | None = None, types: tuple[str, ...] | None = None) -> SplitSpec:
+    """Look up a split by name, optionally overriding its size or types.
+
+    Raises:
+        SahError: unknown split (naming the valid ones) or a split that is not available yet.
+    """
+    if name in NOT_YET:
+        raise SahError(f"split '{name}': not implemented yet ({NOT_YET[name]})")
+    if name not in SPLITS:
+        raise SahError(f"unknown split '{name}'; valid splits: {', '.join([*SPLITS, *NOT_YET])}")
+    spec = SPLITS[name]
+    return SplitSpec(spec.name, tuple(types) if types else spec.types,
+                     spec.per_type if per_type is None else int(per_type), spec.seed_base)
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("SAH_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "sah"
+
+
+def cache_file(cache: Path, scenario_id: str) -> Path:
+    split, stype, idx = scenario_id.split("/")
+    return cache / split / f"{stype}__{idx}.mcap"
+
+
+def _generate_one(args: tuple[str, str, int, str]) -> dict:
+    """Worker: generate one scenario, save it, return its listing row."""
+    scenario_id, stype, seed, cache = args
+    import numpy as np  # noqa: F401  (imported in the worker for its own thread settings)
+
+    sc = generate(stype, scenario_id, seed)
+    path = cache_file(Path(cache), scenario_id)
+    save_scenario(sc, path, generator_version=GENERATOR_VERSION)
+    return listing_row(sc)
+
+
+def listing_row(sc: Scenario) -> dict:
+    """The columns ``sah scenarios`` prints for a scenario."""
+    return {"id": sc.id, "type": sc.type, "town": sc.town, "duration_s": sc.duration_s,
+            "num_agents": int(sc.agents.num_agents), "digest": sc.digest}
+
+
+def _read_index(cache: Path, split: str) -> dict:
+    path = cache / split / INDEX_NAME
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    if data.get("generator_version") != GENERATOR_VERSION:
+        return {}
+    return data.get("rows", {})
+
+
+def _write_index(cache: Path, split: str, rows: dict) -> None:
+    path = cache / split / INDEX_NAME
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"generator_version": GENERATOR_VERSION, "rows": rows}, indent=0, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _valid_cached(cache: Path, scenario_id: str, row: dict | None) -> bool:
+    if row is None:
+        return False
+    path = cache_file(cache, scenario_id)
+    if not path.exists():
+        return False
+    try:
+        meta = read_metadata(path, check_version=False)
+    except SahError:
+        return False
+    return meta.get("generator_version") == GENERATOR_VERSION and meta.get("digest") == row.get("digest")
+
+
+def ensure_split(spec: SplitSpec, cache_dir: Path | None = None, workers: int | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Make sure every scenario of ``spec`` is in the cache; return the listing rows in split order.
+
+    Missing or stale scenarios are generated in a process pool of ``workers`` (default: the
+    available cores). ``progress(done, total)`` is called as scenarios finish.
+    """
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    entries = spec.entries()
+    rows = _read_index(cache, spec.name)
+    todo = [(sid, t, seed) for sid, t, seed in entries if not _valid_cached(cache, sid, rows.get(sid))]
+    done = len(entries) - len(todo)
+    if progress:
+        progress(done, len(entries))
+    if todo:
+        workers = workers or min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                 else (os.cpu_count() or 1))
+        args = [(sid, t, seed, str(cache)) for sid, t, seed in todo]
+        try:
+            if workers <= 1:
+                results: Iterator[dict] = map(_generate_one, args)
+                for row in results:
+                    rows[row["id"]] = row
+                    done += 1
+                    if progress:
+                        progress(done, len(entries))
+            else:
+                with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
+                    for row in pool.map(_generate_one, args, chunksize=2):
+                        rows[row["id"]] = row
+                        done += 1
+                        if progress:
+                            progress(done, len(entries))
+        finally:
+            # keep what was generated even when interrupted
+            _write_index(cache, spec.name, rows)
+    return [rows[sid] for sid, _, _ in entries]
+
+
+def _worker_init() -> None:
+    # one thread per worker process: the generators are numpy-bound and the pool fills the cores
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def load_split(spec: SplitSpec, cache_dir: Path | None = None, limit: int | None = None,
+               per_type_limit: int | None = None, workers: int | None = None,
+               progress: Callable[[int, int], None] | None = None) -> Iterator[Scenario]:
+    """Yield the scenarios of ``spec`` (generating missing ones first), optionally limited."""
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    rows = ensure_split(spec, cache, workers=workers, progress=progress)
+    for row in select_rows(rows, limit, per_type_limit):
+        yield load_scenario(cache_file(cache, row["id"]))
+
+
+def select_rows(rows: list[dict], limit: int | None, per_type_limit: int | None) -> list[dict]:
+    """Rows limited to ``per_type_limit`` per type, then to ``limit`` in total."""
+    if limit is not None and limit < 0:
+        raise SahError(f"limit must be >= 0, got {limit}")
+    if per_type_limit is not None and per_type_limit < 0:
+        raise SahError(f"per-type limit must be >= 0, got {per_type_limit}")
+    out, seen = [], {}
+    for row in rows:
+        if per_type_limit is not None:
+            seen[row["type"]] = seen.get(row["type"], 0) + 1
+            if seen[row["type"]] > per_type_limit:
+                continue
+        out.append(row)
+    return out if limit is None else out[:limit]

@@ -1,0 +1,73 @@
+"""The `sah` command line as a user sees it (run in-process and as a subprocess)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import subprocess
+import sys
+from contextlib import redirect_stdout
+from pathlib import Path
+
+import pytest
+
+from sah_cli.cli.main import COMMANDS, main
+
+
+def run_cli(*args, env_cache=None):
+    env = dict(os.environ)
+    if env_cache is not None:
+        env["SAH_CACHE_DIR"] = str(env_cache)
+    return subprocess.run([sys.executable, "-m", "sah_cli.cli.main", *args], capture_output=True, text=True,
+                          env=env, cwd="/tmp", timeout=300)
+
+
+def test_help_lists_all_subcommands():
+    out = run_cli("--help")
+    assert out.returncode == 0
+    for name in ("train", "simulate", "ablate", "study", "profile", "report", "scenarios"):
+        assert name in out.stdout
+    assert set(COMMANDS) == {"train", "simulate", "ablate", "study", "profile", "report", "scenarios"}
+
+
+@pytest.mark.parametrize("cmd", ["train", "simulate", "ablate", "study", "profile", "report"])
+def test_pending_commands_exit_2(cmd, capsys):
+    assert main([cmd, "seed=1", "--out", "/tmp/x"]) == 2
+    err = capsys.readouterr().err
+    assert "not implemented yet" in err and err.count("\n") == 1
+
+
+def test_bad_inputs_are_one_line_errors(capsys):
+    assert main(["scenarios", "--split", "val15"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown split 'val15'" in err and "interplan" in err and "val14" in err
+    assert main(["scenarios", "seeed=3"]) == 2
+    assert "seeed" in capsys.readouterr().err
+    assert main(["scenarios", "--limit", "-2"]) == 2
+    assert "limit must be >= 0" in capsys.readouterr().err
+    assert main(["scenarios", "split.per_type=0"]) == 2
+    assert "per_type" in capsys.readouterr().err
+    assert main(["scenarios", "notanoverride"]) == 2
+    assert "key=value" in capsys.readouterr().err
+
+
+def test_scenarios_csv_and_render(small_val14, cache_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("SAH_CACHE_DIR", str(cache_dir))
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        rc = main(["scenarios", "--split", "val14", "split.per_type=1", "--format", "csv", "--render",
+                   str(tmp_path / "png"), "--limit", "3"])
+    assert rc == 0
+    rows = list(csv.DictReader(io.StringIO(buf.getvalue())))
+    assert list(rows[0]) == ["id", "type", "town", "duration_s", "num_agents", "digest"]
+    assert len(rows) == 3 and rows[0]["digest"] == small_val14[0].digest
+    pngs = sorted(Path(tmp_path / "png").glob("*.png"))
+    assert len(pngs) == 3 and all(p.stat().st_size > 10_000 for p in pngs)
+
+
+def test_scenarios_from_another_folder(small_interplan, cache_dir):
+    out = run_cli("scenarios", "--split", "interplan", "split.per_type=1", "--format", "csv", env_cache=cache_dir)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert len(lines) == 9 and lines[0].startswith("id,type,town")

@@ -1,0 +1,90 @@
+"""The expert driver on a hand-built straight road: following, stopping, lights, lane changes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sah_cli.geometry import box_corners, boxes_overlap
+from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
+from sah_cli.scenario.driver import PACIFICA, DriverParams, StaticSpec, VehicleSpec, idm_accel, simulate
+from sah_cli.types import AgentType, LightState, StateIdx, TurnKind
+
+
+def road(n_lanes: int = 2, length: float = 400.0, with_light: bool = False) -> RoadMap:
+    """Straight eastbound road with ``n_lanes`` lanes (lane 1 leftmost), optional signalised connector."""
+    lanes, w = {}, 3.5
+    xs = np.arange(0.0, length + 0.25, 0.5)
+    ids = list(range(1, n_lanes + 1))
+    for k, lid in enumerate(ids):
+        y = -k * w
+        c = np.column_stack([xs, np.full_like(xs, y)])
+        lanes[lid] = dict(id=lid, centerline=c, left_boundary=c + [0, w / 2], right_boundary=c - [0, w / 2],
+                          width=w, speed_limit=12.0, roadblock=100,
+                          left=ids[k - 1] if k > 0 else None, right=ids[k + 1] if k + 1 < n_lanes else None)
+    rbs = {100: Roadblock(100, tuple(ids))}
+    programs = {}
+    if with_light:
+        xs2 = np.arange(length, length + 30.25, 0.5)
+        c = np.column_stack([xs2, np.zeros_like(xs2)])
+        lanes[50] = dict(id=50, centerline=c, left_boundary=c + [0, w / 2], right_boundary=c - [0, w / 2], width=w,
+                         speed_limit=12.0, roadblock=200, predecessors=(1,), is_connector=True,
+                         turn=TurnKind.STRAIGHT, light_group=7, intersection=1)
+        lanes[1]["successors"] = (50,)
+        rbs[200] = Roadblock(200, (50,), is_connector=True, intersection=1)
+        programs = {1: LightProgram(1, ((7,), (8,)), (10.0, 30.0))}
+    return RoadMap("test", {k: Lane(**v) for k, v in lanes.items()}, rbs, light_programs=programs)
+
+
+def ego(**kw) -> VehicleSpec:
+    kw.setdefault("params", DriverParams(speed_factor=1.0))
+    return VehicleSpec(is_ego=True, length=PACIFICA["length"], width=PACIFICA["width"], **kw)
+
+
+def test_idm_accel_limits():
+    p = {"s0": 2.0, "T": 1.5, "a": 1.0, "b": 2.0}
+    assert abs(idm_accel(np.array(0.0), np.array(10.0), np.array(1e9), np.array(0.0), p) - 1.0) < 1e-9
+    assert abs(idm_accel(np.array(10.0), np.array(10.0), np.array(1e9), np.array(0.0), p)) < 1e-9
+    assert idm_accel(np.array(10.0), np.array(10.0), np.array(5.0), np.array(0.0), p) < -5.0
+
+
+def test_follows_and_stops_behind_a_stopped_car():
+    m = road(1)
+    cars = [ego(route=[100], lane=1, s=5.0, speed=10.0),
+            VehicleSpec(route=[100], lane=1, s=60.0, speed=8.0, params=DriverParams(speed_factor=0.7),
+                        lane_changes=False)]
+    st = [StaticSpec(200.0, 0.0, 0.0, 4.5, 2.0, 1.5, AgentType.VEHICLE)]
+    log = simulate(m, cars, st, [], 400, np.zeros((400, 0), np.uint8), np.random.default_rng(0))
+    e = log.ego
+    assert e[-1, StateIdx.VX] < 0.1 and e[-1, StateIdx.X] < 190.0
+    lead = log.vehicles[0]
+    e_box = box_corners(e[:, 0] + 1.461 * np.cos(e[:, 2]), e[:, 1], e[:, 2], 5.176, 2.297)
+    l_box = box_corners(lead[:, 0], lead[:, 1], lead[:, 2], 4.8, 2.0)
+    assert not boxes_overlap(e_box, l_box).any()
+    # physically consistent: speed integrates to the travelled distance
+    assert abs((e[-1, 0] - e[0, 0]) - np.sum(0.5 * (e[1:, 3] + e[:-1, 3]) * 0.1)) < 1.0
+
+
+def test_stops_at_red_and_goes_at_green():
+    m = road(1, length=120.0, with_light=True)
+    t = np.arange(250) * 0.1
+    lights = m.light_states(t)
+    log = simulate(m, [ego(route=[100, 200], lane=1, s=20.0, speed=10.0)], [], [], 250, lights,
+                   np.random.default_rng(0))
+    x = log.ego[:, 0]
+    green = lights[:, 0] == LightState.GREEN
+    # never beyond the stop line (lane end at x = 120) while red unless it entered on green/yellow
+    entered = np.argmax(x + 4.049 > 120.0)
+    assert lights[entered - 1, 0] != LightState.RED
+    assert green[entered:].any()
+
+
+def test_mandatory_lane_change_is_smooth():
+    m = road(2)
+    # the route only continues from lane 1: make lane 2 end early by asking for lane 1 as the target
+    spec = ego(route=[100], lane=2, s=5.0, speed=10.0, target_lanes=(1,))
+    log = simulate(m, [spec], [], [], 200, np.zeros((200, 0), np.uint8), np.random.default_rng(0))
+    y = log.ego[:, StateIdx.Y]
+    assert abs(y[0] + 3.5) < 0.05 and abs(y[-1]) < 0.1
+    lateral_speed = np.abs(np.diff(y)) / 0.1
+    assert lateral_speed.max() < 2.0, "a 3-5 s manoeuvre, not a jump"
+    assert 1 in log.ego_lanes and 2 in log.ego_lanes

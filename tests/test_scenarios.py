@@ -1,0 +1,152 @@
+"""The generated benchmark: split definitions, determinism, caching, and the expert's quality."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sah_cli.geometry import project_points
+from sah_cli.scenario import splits as splits_mod
+from sah_cli.scenario.io import load_scenario
+from sah_cli.scenario.recipes import generate
+from sah_cli.scenario.recipes.common import expert_problems
+from sah_cli.scenario.splits import SPLITS, ensure_split, load_split, split_spec
+from sah_cli.types import AgentType, DENSITY_TYPES, LONG_TAIL_TYPES, NUPLAN_TYPES, OBSTACLE_TYPES, SahError, StateIdx
+
+
+def test_split_definitions():
+    ip, val, test = SPLITS["interplan"].entries(), SPLITS["val14"].entries(), SPLITS["test14-random"].entries()
+    assert len(ip) == 80 and len(val) == 280 and len(test) == 280
+    assert {t for _, t, _ in ip} == set(LONG_TAIL_TYPES)
+    assert all(sum(1 for _, t, _ in val if t == ty) == 20 for ty in NUPLAN_TYPES)
+    seeds = [s for spec in SPLITS.values() for _, _, s in spec.entries()]
+    assert len(seeds) == len(set(seeds)), "seeds are disjoint across splits"
+    assert len(split_spec("val14", per_type=3).entries()) == 42
+
+
+def test_bad_split_inputs():
+    with pytest.raises(SahError, match="valid splits: interplan"):
+        split_spec("val15")
+    with pytest.raises(SahError, match="not implemented yet"):
+        split_spec("test14-hard")
+    with pytest.raises(SahError, match="per_type must be >= 1"):
+        split_spec("val14", per_type=0)
+    with pytest.raises(SahError, match="valid types"):
+        generate("parallel_parking", "x/y/0", 1)
+
+
+def test_every_type_has_its_shape(small_interplan, small_val14):
+    assert [s.type for s in small_interplan] == list(LONG_TAIL_TYPES)
+    assert [s.type for s in small_val14] == list(NUPLAN_TYPES)
+    for sc in small_interplan:
+        assert sc.duration_s == 30.0 and sc.early_stop and sc.num_steps == 321
+        assert len(sc.expert_reference) == 301
+    for sc in small_val14:
+        assert sc.duration_s == 15.0 and not sc.early_stop and sc.num_steps == 171
+        assert np.allclose(sc.expert_reference, sc.ego[20:, :3])
+
+
+@pytest.mark.parametrize("which", ["interplan", "val14"])
+def test_expert_solves_the_small_splits(which, small_interplan, small_val14):
+    for sc in small_interplan if which == "interplan" else small_val14:
+        assert expert_problems(sc) == [], sc.id
+
+
+def test_long_tail_layouts(small_interplan):
+    by_type = {s.type: s for s in small_interplan}
+    for t in OBSTACLE_TYPES:
+        sc = by_type[t]
+        assert len(sc.obstacle_points) >= 1
+        if t != "jaywalker":
+            # obstacles start 20-60 m ahead of the ego at t = 0 (along its heading)
+            ego0 = sc.ego[20]
+            d = (sc.obstacle_points - ego0[:2]) @ np.array([np.cos(ego0[2]), np.sin(ego0[2])])
+            assert 15.0 <= d.min() <= 65.0, (t, d.min())
+    cz = by_type["construction_zone"]
+    assert (cz.agents.types == AgentType.TRAFFIC_CONE).sum() >= 3
+    acc = by_type["accident_zone"]
+    assert 2 <= (acc.agents.stopped() & (acc.agents.types == AgentType.VEHICLE)).sum() <= 3
+    jw = by_type["jaywalker"]
+    peds = jw.agents.of_type(AgentType.PEDESTRIAN)
+    assert np.isfinite(jw.agents.trigger_distance[peds]).all() and np.all(jw.agents.cross_time[peds] >= 15.0 - 1e-6)
+    # triggered pedestrians are absent until the ego comes within 50 m
+    assert not jw.agents.valid[peds, 0].any()
+    for t in DENSITY_TYPES:
+        sc = by_type[t]
+        start_lane = sc.map.lane_at(sc.ego[20, :2], float(sc.ego[20, StateIdx.YAW]))
+        assert start_lane not in sc.goal_lanes, "the goal lane needs a lane change"
+        final_lane = sc.map.lane_at(sc.ego[-1, :2], float(sc.ego[-1, StateIdx.YAW]))
+        assert final_lane in sc.goal_lanes
+        assert sc.meta["behavior"] in ("assertive", "mixed", "cautious")
+
+
+def test_regular_types_show_their_situation(small_val14):
+    by_type = {s.type: s for s in small_val14}
+    v = by_type["high_magnitude_speed"].ego[:, StateIdx.VX]
+    assert v.max() > 13.0
+    assert by_type["low_magnitude_speed"].ego[20:, StateIdx.VX].max() < 6.0
+    assert by_type["stationary_in_traffic"].ego[20:60, StateIdx.VX].max() < 1.0
+    lat = by_type["high_lateral_acceleration"].ego[:, StateIdx.AY]
+    assert np.abs(lat).max() > 1.0
+    sw = by_type["stopping_with_lead"].ego[:, StateIdx.VX]
+    assert sw[20] > 3.0 and sw[-1] < 0.5
+    long = by_type["behind_long_vehicle"].agents
+    assert (long.size[:, 0] >= 10.0).any()
+    ped = by_type["waiting_for_pedestrian_to_cross"]
+    assert ped.agents.of_type(AgentType.PEDESTRIAN).any()
+    assert ped.ego[20:, StateIdx.VX].min() < 0.5, "the ego waits for the pedestrian"
+    lc = by_type["changing_lane"]
+    lanes = lc.meta["ego_lanes"]
+    rbs = [lc.map.lanes[x].roadblock for x in lanes if x in lc.map.lanes]
+    assert len(lanes) > len(set(rbs)), "a lane change within a roadblock"
+    for name in ("starting_left_turn", "starting_right_turn"):
+        sc = by_type[name]
+        assert sc.ego[20, StateIdx.VX] < 1.0
+        turned = abs(np.unwrap(sc.ego[:, StateIdx.YAW])[-1] - sc.ego[20, StateIdx.YAW])
+        assert turned > 1.0, name
+
+
+def test_generation_is_deterministic_and_cached(tmp_path, monkeypatch):
+    spec = split_spec("val14", per_type=1, types=("following_lane_with_lead", "behind_long_vehicle"))
+    first = ensure_split(spec, tmp_path / "a", workers=1)
+    again = ensure_split(spec, tmp_path / "a", workers=1)  # from the cache
+    fresh = ensure_split(spec, tmp_path / "b", workers=2)  # regenerated in a process pool
+    assert [r["digest"] for r in first] == [r["digest"] for r in again] == [r["digest"] for r in fresh]
+    sc = next(load_split(spec, tmp_path / "a"))
+    assert sc.digest == first[0]["digest"]
+    # a new generator version invalidates the cache
+    calls = []
+    real = splits_mod._generate_one
+    monkeypatch.setattr(splits_mod, "GENERATOR_VERSION", "test-bump")
+    monkeypatch.setattr(splits_mod, "_generate_one", lambda a: calls.append(a) or real(a))
+    ensure_split(spec, tmp_path / "a", workers=1)
+    assert len(calls) == 2
+
+
+def test_cached_file_round_trip(small_val14, cache_dir):
+    sc = small_val14[0]
+    again = load_scenario(splits_mod.cache_file(cache_dir, sc.id))
+    assert again.digest == sc.digest
+    assert np.array_equal(again.agents.states, sc.agents.states)
+
+
+def test_expert_log_is_smooth_and_feasible(small_val14, small_interplan):
+    for sc in small_val14 + small_interplan:
+        ego = sc.ego
+        assert np.abs(ego[:, StateIdx.STEER]).max() <= 0.6 + 1e-9
+        step = np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=1)
+        v = 0.5 * (ego[1:, StateIdx.VX] + ego[:-1, StateIdx.VX])
+        # the logged speed matches the logged motion (kinematic consistency)
+        assert np.abs(step - v * sc.dt).max() < 0.25, sc.id
+        assert np.abs(ego[:, StateIdx.AX]).max() < 6.5, sc.id
+
+
+def test_route_follows_the_expert(small_val14):
+    for sc in small_val14:
+        lanes = [x for x in sc.meta["ego_lanes"] if x in sc.map.lanes]
+        rbs = {sc.map.lanes[x].roadblock for x in lanes}
+        assert rbs <= set(sc.route) | {sc.map.lanes[lanes[0]].roadblock}, sc.id
+        s, lat = project_points(sc.expert_reference[:, :2], np.concatenate(
+            [[0], np.cumsum(np.linalg.norm(np.diff(sc.expert_reference[:, :2], axis=0), axis=1))]),
+            sc.goal[None, :2])
+        assert abs(lat[0]) < 1.0
