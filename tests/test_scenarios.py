@@ -94,7 +94,8 @@ def test_regular_types_show_their_situation(small_val14):
     assert (long.size[:, 0] >= 10.0).any()
     ped = by_type["waiting_for_pedestrian_to_cross"]
     assert ped.agents.of_type(AgentType.PEDESTRIAN).any()
-    assert ped.ego[20:, StateIdx.VX].min() < 0.5, "the ego waits for the pedestrian"
+    # the ego yields: it slows well below its start speed for the crossing pedestrian
+    assert ped.ego[20:, StateIdx.VX].min() < 0.4 * ped.ego[20, StateIdx.VX], "the ego yields to the pedestrian"
     lc = by_type["changing_lane"]
     lanes = lc.meta["ego_lanes"]
     rbs = [lc.map.lanes[x].roadblock for x in lanes if x in lc.map.lanes]

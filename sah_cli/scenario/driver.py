@@ -475,6 +475,8 @@ class ExpertWorld:
         spec = veh.spec
         if not spec.lane_changes or veh.changing(t) or t - veh.last_lc < 4.0:
             return
+        if spec.is_ego and t < 2.0 + DT:
+            return  # the ego keeps its lane during the 2 s history: the scenario starts in that lane
         lane_id = veh.path.lane_at(veh.s)
         lane = self.map.lanes[lane_id]
         if lane.is_connector:

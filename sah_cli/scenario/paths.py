@@ -187,7 +187,9 @@ def random_route(road_map: RoadMap, start_lane: int, min_length: float, rng: np.
     rb = route[0]
     first = True
     while length < min_length:
-        conns = [c for lid in road_map.roadblocks[rb].lanes for c in road_map.lanes[lid].successors]
+        # from the start lane itself first (no lane change needed), later from any lane of the block
+        lanes = [start_lane] if rb == route[0] and turn is None else road_map.roadblocks[rb].lanes
+        conns = [c for lid in lanes for c in road_map.lanes[lid].successors]
         conns = [c for c in conns if road_map.lanes[c].roadblock not in route]
         if not conns:
             break
