@@ -45,7 +45,7 @@ def test_junctions_have_lights_and_turns(town):
     prog = next(iter(m.light_programs.values()))
     t = np.arange(0, prog.cycle_s, 0.1)
     states = prog.states(t)
-    for g, st in states.items():
+    for st in states.values():
         assert (st == LightState.GREEN).any() and (st == LightState.RED).any() and (st == LightState.YELLOW).any()
     # split phasing: never two groups of one junction green at once
     greens = np.stack([st == LightState.GREEN for st in states.values()])

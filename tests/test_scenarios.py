@@ -151,3 +151,16 @@ def test_route_follows_the_expert(small_val14):
             [[0], np.cumsum(np.linalg.norm(np.diff(sc.expert_reference[:, :2], axis=0), axis=1))]),
             sc.goal[None, :2])
         assert abs(lat[0]) < 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["interplan", "val14"])
+def test_expert_solves_every_scenario_of_the_split(name, tmp_path_factory):
+    """Acceptance: the expert log of every scenario is collision-free, stays in the drivable area,
+    runs no red light and reaches its goal (long-tail: passes the obstacles / reaches the goal lane)."""
+    cache = tmp_path_factory.mktemp(f"full-{name}")
+    count = 0
+    for sc in load_split(split_spec(name), cache, workers=2):
+        assert expert_problems(sc) == [], sc.id
+        count += 1
+    assert count == (80 if name == "interplan" else 280)

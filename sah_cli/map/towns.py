@@ -225,7 +225,7 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
     intersections: dict[int, Polygon] = {}
     programs: dict[int, LightProgram] = {}
     next_group = 1
-    for jn, (node, node_ends) in enumerate(sorted(ends.items())):
+    for jn, (_node, node_ends) in enumerate(sorted(ends.items())):
         if len(node_ends) < 2:
             continue
         junction_id = jn + 1

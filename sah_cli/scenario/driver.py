@@ -371,7 +371,7 @@ class ExpertWorld:
                 continue
             for e in by_lane.get(lane, ()):
                 entries.append((off + e[1], e))
-        for pos, (lane, s_in, v, back, owner, kind) in entries:
+        for pos, (_lane, _s_in, v, back, owner, kind) in entries:
             if owner == i or owner in bypassed:
                 continue
             if pos <= veh.s or pos > horizon:
@@ -391,7 +391,7 @@ class ExpertWorld:
                 if abs(wrap_angle(side.headings[0] - self.map.lanes[veh.path.lanes[0]].headings[0])) > 1.5:
                     continue
                 s_side, _ = project_points(side.centerline, side.s, np.array([[veh.x, veh.y]]))
-                for lane_o, s_in, v, back, owner, kind in by_lane.get(sl, ()):
+                for _lane, s_in, v, back, owner, kind in by_lane.get(sl, ()):
                     if owner == i or kind != "veh" or s_in <= s_side[0]:
                         continue
                     gap = s_in - back - (s_side[0] + veh.front)

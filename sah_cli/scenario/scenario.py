@@ -14,7 +14,6 @@ from functools import cached_property
 
 import numpy as np
 
-from sah_cli.geometry import Array
 from sah_cli.map.model import RoadMap
 from sah_cli.types import AGENT_STATE_DIM, EGO_STATE_DIM, AgentType, Behavior
 

@@ -21,7 +21,6 @@ from sah_cli.scenario.recipes.common import (
     RecipeRejected,
     ego_box,
     ego_spec,
-    lane_ahead,
     lane_point,
     route_from,
     spawn_traffic,
@@ -157,7 +156,7 @@ def accident_zone(rng, town):
     s = s0
     sign = float(rng.choice([-1.0, 1.0]))
     pts = []
-    for k in range(n):
+    for _ in range(n):
         length, width, height = vehicle_size(rng)
         # crashed orientations: alternating yaws of 12-26 degrees off the lane, so consecutive cars
         # differ by 24-52 degrees and the wreck stays passable within the neighbour lane

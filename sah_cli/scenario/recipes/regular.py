@@ -16,7 +16,6 @@ from sah_cli.scenario.recipes.common import (
     ego_box,
     ego_spec,
     green_at,
-    lane_ahead,
     lane_point,
     lanes_where,
     route_from,
@@ -203,7 +202,7 @@ def traversing_pickup_dropoff(rng, town):
                 vehicles=[ego_spec(m, lane, s, float(ln.speed_limit * rng.uniform(0.5, 0.7)), route, rng)])
     # parked cars in the bay
     coords = np.array(bay.exterior.coords)
-    for k in range(int(rng.integers(1, 4))):
+    for _ in range(int(rng.integers(1, 4))):
         sp = float(s_bay[0] + rng.uniform(-25, 25))
         x, y, h = lane_point(m, lane, sp)
         side = 1.0 if m.left_hand else -1.0
@@ -249,7 +248,8 @@ def waiting_for_pedestrian_to_cross(rng, town):
     plan.pedestrians.append(PedestrianSpec(start=start, end=end, speed=float(rng.uniform(1.1, 1.5)),
                                            start_time=float(rng.uniform(0.5, 2.0))))
     plan.meta = {"crosswalk": k}
-    return _with_traffic(plan, rng, gap=(30.0, 80.0), extra_boxes=[np.array(cw.buffer(3.0).envelope.exterior.coords)[:4]])
+    keep_clear = np.array(cw.buffer(3.0).envelope.exterior.coords)[:4]
+    return _with_traffic(plan, rng, gap=(30.0, 80.0), extra_boxes=[keep_clear])
 
 
 def behind_long_vehicle(rng, town):
