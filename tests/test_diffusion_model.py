@@ -67,6 +67,15 @@ def test_attention_is_global() -> None:
         assert (layer(tokens)[0, -1] - layer(moved)[0, -1]).abs().max() > 1e-3
 
 
+def test_inference_ffn_blocks_match_autograd_path() -> None:
+    torch.manual_seed(0)
+    model = DiffusionProposalModel(ModelConfig(feature_dim=16, num_layers=2)).eval()
+    args = (_history(30), torch.randn(30, 16, 3), torch.randint(0, 100, (30,)))  # 630 rows: 2 blocks
+    with torch.no_grad():
+        fast = model(*args)
+    torch.testing.assert_close(fast, model(*args), atol=1e-7, rtol=1e-5)
+
+
 def test_invalid_config_is_rejected() -> None:
     with pytest.raises(ValueError, match="divisible"):
         ModelConfig(feature_dim=12, num_heads=8)

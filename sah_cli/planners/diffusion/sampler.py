@@ -26,9 +26,9 @@ from sah_cli.planners.diffusion.schedule import NoiseSchedule
 VERLET_SCALE = 4.0
 #: Spacing of the 16 predicted poses [s].
 FUTURE_DT_S = 0.5
-#: DDIM steps used when a caller does not say. Measured (bench/diffusion_bench.py, d = 16, 2 threads):
-#: about 45-60 ms per step at N = 256, so 5 steps (~250-330 ms) is the most that fits the 400 ms budget
-#: with margin; 10 steps (~450-600 ms) does not.
+#: DDIM steps used when a caller does not say. Measured with bench/diffusion_bench.py (d = 16, 2 threads,
+#: median of 5): N = 256 takes 236-327 ms at 5 steps and 529-656 ms at 10, so 5 is the most that keeps
+#: the 400 ms budget; N = 32 takes ~48 ms at 5 steps.
 DEFAULT_STEPS = 5
 HEADING = 2
 
