@@ -56,16 +56,11 @@ def main() -> None:
     results = {"cpu_count": os.cpu_count()}
     results.update(bench_towns())
     results.update(bench_generation())
-    try:
-        from bench.diffusion_bench import main as diffusion_main  # noqa: F401
-        have_diffusion = True
-    except ImportError:
-        have_diffusion = False
-    if have_diffusion:
-        from bench import diffusion_bench
+    from bench.diffusion_bench import bench_sampling
+    from sah_cli.planners.diffusion.sampler import DEFAULT_STEPS
 
-        if hasattr(diffusion_bench, "collect"):
-            results.update(diffusion_bench.collect())
+    for row in bench_sampling([DEFAULT_STEPS], [32, 256], reps=5):
+        results[f"diffusion_sample_n{row['n']}_steps{row['steps']}_median_ms"] = round(row["median_ms"], 1)
     out = Path("outputs/bench")
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(results, indent=2))

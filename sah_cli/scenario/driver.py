@@ -449,8 +449,6 @@ class ExpertWorld:
             # conflicting traffic inside the junction, or no room behind the junction exit
             if dist < 15.0 and self._box_blocked(i, veh, lid):
                 return start - 0.5
-            if state_is_red_committed(veh, lid):
-                continue
         return None
 
     def _box_blocked(self, i: int, veh: _Veh, conn: int) -> bool:
@@ -668,15 +666,12 @@ class ExpertWorld:
             first = min(s_obs)
             if first - veh.s > 70.0:
                 return
-            last = max(self._pos_on(veh.path, self.map.lane_at(np.array([self.statics[k].x, self.statics[k].y])) or
-                                    veh.path.lanes[0], 0.0) or first for k in bp.obstacles)
             # the far end of the obstacle group along the path
             far = first
             for k in bp.obstacles:
                 st = self.statics[k]
                 sp, _ = project_points(veh.path.xy, veh.path.s, box_corners(st.x, st.y, st.yaw, st.length, st.width))
                 far = max(far, float(sp.max()))
-            del last
             ramp = float(np.clip(veh.v * 3.0, 14.0, 35.0))
             s1 = first - veh.front - bp.margin
             s0 = s1 - ramp
@@ -863,10 +858,6 @@ class ExpertWorld:
             veh.x, veh.y = xr, yr
             if moving_ref:
                 veh.yaw = hr
-
-
-def state_is_red_committed(veh: _Veh, lane: int) -> bool:
-    return lane in veh.committed
 
 
 def simulate(road_map: RoadMap, vehicles: list[VehicleSpec], statics: list[StaticSpec],

@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-import shapely
 
 from sah_cli.geometry import Array, box_corners, boxes_overlap, project_points
 from sah_cli.map.model import LightProgram, RoadMap
@@ -93,11 +92,6 @@ def green_at(programs: dict[int, LightProgram], junction: int, group: int, t_gre
     out = dict(programs)
     out[junction] = dataclasses.replace(prog, offset_s=float(offset))
     return out
-
-
-def red_until(programs: dict[int, LightProgram], junction: int, group: int, t_green: float):
-    """Same as :func:`green_at` (the group is red before ``t_green`` by construction of the cycle)."""
-    return green_at(programs, junction, group, t_green)
 
 
 def route_from(road_map: RoadMap, lane: int, length: float, rng: np.random.Generator,
@@ -373,11 +367,3 @@ def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
             if final_lane not in sc.goal_lanes:
                 problems.append("does not reach the goal lane")
     return problems
-
-
-def occupied_box(x: float, y: float, yaw: float, length: float, width: float) -> Array:
-    return box_corners(x, y, yaw, length, width)
-
-
-def polygon_of(corners: Array) -> shapely.Polygon:
-    return shapely.Polygon(corners)

@@ -9,8 +9,6 @@ changes to a goal lane through traffic with integer gaps of 10-99 / 10-49 / 10-3
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from sah_cli.geometry import box_corners, project_points
@@ -360,4 +358,3 @@ TOWN_CHOICES = {
     "medium_traffic_density": ("las_vegas", "singapore"),
     "high_traffic_density": ("las_vegas", "singapore"),
 }
-_ = dataclasses
