@@ -132,19 +132,21 @@ def project_points(xy: Array, s_cum: Array, points: Array) -> tuple[Array, Array
         (s, lateral): arc length of the closest point ``[N]`` and signed lateral offset ``[N]``
         (positive = left of the direction of travel).
     """
-    points = np.atleast_2d(points)
-    a = xy[:-1]  # Shape: (P-1, 2)
-    d = xy[1:] - a
-    seg_len2 = np.maximum((d**2).sum(-1), 1e-12)
-    # Shape: (N, P-1) fraction along each segment.
-    rel = points[:, None, :] - a[None]
-    t = np.clip((rel * d[None]).sum(-1) / seg_len2[None], 0.0, 1.0)
-    closest = a[None] + t[..., None] * d[None]
-    dist2 = ((points[:, None, :] - closest) ** 2).sum(-1)
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    ax, ay = xy[:-1, 0], xy[:-1, 1]  # Shape: (P-1,)
+    dx, dy = xy[1:, 0] - ax, xy[1:, 1] - ay
+    seg_len2 = np.maximum(dx * dx + dy * dy, 1e-12)
+    # Shape: (N, P-1) offsets from each segment start and fraction along each segment.
+    px = points[:, 0:1] - ax
+    py = points[:, 1:2] - ay
+    t = np.clip((px * dx + py * dy) / seg_len2, 0.0, 1.0)
+    ex = px - t * dx
+    ey = py - t * dy
+    dist2 = ex * ex + ey * ey
     k = np.argmin(dist2, axis=1)
     idx = np.arange(len(points))
     s = s_cum[k] + t[idx, k] * np.sqrt(seg_len2[k])
-    cross = d[k, 0] * rel[idx, k, 1] - d[k, 1] * rel[idx, k, 0]
+    cross = dx[k] * py[idx, k] - dy[k] * px[idx, k]
     lateral = np.sign(cross) * np.sqrt(dist2[idx, k])
     return s, lateral
 

@@ -234,7 +234,11 @@ class RoadMap:
     def distance_to_drivable(self, points: Array) -> Array:
         """Distance ``[N]`` of points ``[N, 2]`` outside the drivable area (0 inside)."""
         points = np.atleast_2d(points)
-        return shapely.distance(self.drivable_area, shapely.points(points))
+        out = np.zeros(len(points))
+        outside = ~self.in_drivable_area(points)
+        if outside.any():
+            out[outside] = shapely.distance(self.drivable_area, shapely.points(points[outside]))
+        return out
 
     # ------------------------------------------------------------------ graph
     @cached_property

@@ -223,6 +223,7 @@ class ExpertWorld:
         self.vehs: list[_Veh] = []
         self._env_cache: dict = {}
         self._path_cache: dict = {}
+        self._ped_occ: dict = {}  # (pedestrian, x, y) -> its occupant entries (it often stands still)
         for spec in vehicles:
             lanes, kind = follow_route(road_map, spec.lane, spec.route, 0.0)
             if kind == "exit" and spec.stop_at_end:
@@ -273,12 +274,11 @@ class ExpertWorld:
         limit = np.where(np.isfinite(p.speed_limit), p.speed_limit, 13.0) * veh.spec.params.speed_factor
         curve = np.sqrt(veh.spec.params.lat_acc_max / np.maximum(np.abs(p.curvature), 1e-4))
         allowed = np.minimum(limit, curve)
-        env = allowed.copy()
         b = 0.8 * veh.spec.params.b_comf
-        ds = np.diff(p.s)
-        for k in range(len(env) - 2, -1, -1):
-            env[k] = min(env[k], np.sqrt(env[k + 1] ** 2 + 2.0 * b * ds[k]))
-        return env
+        # braking ahead: v_k^2 = min over j >= k of (allowed_j^2 + 2 b (s_j - s_k)), a reverse
+        # cumulative minimum
+        q = allowed**2 + 2.0 * b * p.s
+        return np.sqrt(np.maximum(np.minimum.accumulate(q[::-1])[::-1] - 2.0 * b * p.s, 0.0))
 
     def _static_occupancy(self) -> list[tuple[int, float, int]]:
         """(lane id, arc length of the object's nearest edge on that lane, static index) triples."""
@@ -325,6 +325,11 @@ class ExpertWorld:
         for lid, s_in, k in self.static_occ:
             occ.append((lid, s_in, 0.0, 0.0, -1 - k, "static"))
         for m in np.flatnonzero(ped_on):
+            key = (int(m), round(float(ped_xy[m, 0]), 2), round(float(ped_xy[m, 1]), 2))
+            if key in self._ped_occ:
+                occ += self._ped_occ[key]
+                continue
+            n_before = len(occ)
             ped = self.peds[m]
             d = ped.end - ped.start
             d = d / max(np.linalg.norm(d), 1e-6)
@@ -334,6 +339,8 @@ class ExpertWorld:
                 if lane.polygon.intersects(seg):
                     s, _ = project_points(lane.centerline, lane.s, np.array(seg.exterior.coords))
                     occ.append((lid, float(s.min()), 0.0, 0.0, -1000 - m, "ped"))
+            self._ped_occ = {k: v for k, v in self._ped_occ.items() if k[0] != m}  # keep the latest only
+            self._ped_occ[key] = occ[n_before:]
         return _Occ(occ)
 
     def _bypass_offset(self, s: float | Array) -> Array:
@@ -490,12 +497,17 @@ class ExpertWorld:
         p = self._idm_params(veh)
         a_cur = float(idm_accel(np.array(veh.v), np.array(self._v0(veh)), np.array(gap), np.array(v_lead), p))
         best = None
+        n_cur = self._changes_needed(spec, lane_id)
         for side in (lane.left, lane.right):
             if side is None:
                 continue
             new_path = self._route_path(spec, side)
             if new_path is None:
                 continue
+            n_new = self._changes_needed(spec, side)
+            # a mandatory merge (route or goal lane) accepts the shorter, still safe, gaps that
+            # drivers take in dense traffic: 0.6 x the headways, firmer braking of the new follower
+            mandatory = n_new < n_cur
             lanes = new_path.lanes
             s_new, lat = project_points(new_path.xy, new_path.s, np.array([[veh.x, veh.y]]))
             s_new = float(s_new[0])
@@ -504,30 +516,39 @@ class ExpertWorld:
             gap_n, v_n = self._lead(i, tmp, occ, t, step)
             a_new = float(idm_accel(np.array(veh.v), np.array(self._v0(tmp, self._envelope(tmp))),
                                     np.array(gap_n), np.array(v_n), p))
+            if mandatory:
+                p_m = dict(p, T=p["T"] * 0.6)
+                a_new = float(idm_accel(np.array(veh.v), np.array(self._v0(tmp, self._envelope(tmp))),
+                                        np.array(gap_n), np.array(v_n), p_m))
             follower = self._follower(i, new_path, s_new, occ)
-            safe = gap_n > 1.0 + 0.3 * veh.v
+            safe = gap_n > 1.0 + (0.2 if mandatory else 0.3) * veh.v
             a_f_new = a_f_old = 0.0
             if follower is not None:
                 f_gap, fj = follower
                 vf = self.vehs[fj]
                 pf = self._idm_params(vf)
+                if mandatory:
+                    pf = dict(pf, T=pf["T"] * 0.6)
                 a_f_new = float(idm_accel(np.array(vf.v), np.array(self._v0(vf)), np.array(f_gap),
                                           np.array(veh.v), pf))
                 a_f_old = float(vf.a)
                 cautious = spec.is_ego and vf.spec.behavior == Behavior.CAUTIOUS
-                b_safe = 3.0 if cautious else 2.0
+                b_safe = 3.0 if (cautious or mandatory) else 2.0
                 safe &= a_f_new > -b_safe and f_gap > 1.0 + 0.2 * vf.v
-            if not safe or not self._predict_clear(i, new_path, s_new, float(lat[0]), spec.params.lc_duration):
+            if not safe:
                 continue
             incentive = a_new - a_cur + spec.params.politeness * (a_f_new - a_f_old)
-            n_cur, n_new = self._changes_needed(spec, lane_id), self._changes_needed(spec, side)
-            if n_new < n_cur:
+            if mandatory:
                 # a mandatory change (route or goal lane): taken whenever it is safe, i.e. the new
-                # lead needs no more than comfortable braking
-                incentive = 3.0 if a_new > -spec.params.b_comf * 1.2 else -1.0
+                # lead needs no more than firm braking
+                incentive = 3.0 if a_new > -spec.params.b_comf * 1.5 else -1.0
             elif n_new > n_cur:
                 incentive -= 5.0
-            if incentive > spec.params.lc_threshold and (best is None or incentive > best[0]):
+            if incentive <= spec.params.lc_threshold or (best is not None and incentive <= best[0]):
+                continue
+            # the costly check last: nobody comes near over the whole manoeuvre
+            margin = 0.5 if mandatory else 0.8
+            if self._predict_clear(i, new_path, s_new, float(lat[0]), spec.params.lc_duration, margin):
                 best = (incentive, new_path, s_new, float(lat[0]), lanes[0])
         if best is not None:
             _, new_path, s_new, lat, first_lane = best
@@ -622,19 +643,27 @@ class ExpertWorld:
         # Shape: (K, 4, 2) the inflated boxes over the prediction horizon.
         own = box_corners(xy[:, 0] + np.cos(h) * c, xy[:, 1] + np.sin(h) * c, h,
                           veh.spec.length + 2 * margin, veh.spec.width + 2 * margin)
-        reach = float(np.max(np.hypot(xy[:, 0] - veh.x, xy[:, 1] - veh.y))) + 80.0
+        # only road users that can get within reach of the predicted poses over the horizon
+        reach = float(np.max(np.hypot(xy[:, 0] - veh.x, xy[:, 1] - veh.y))) + 15.0
+        horizon = float(ts[-1])
         boxes = []
+        cands = []
         for j, vj in enumerate(self.vehs):
-            if j == i or not vj.valid or np.hypot(vj.x - veh.x, vj.y - veh.y) > reach:
+            if j == i or not vj.valid or math.hypot(vj.x - veh.x, vj.y - veh.y) > reach + vj.v * horizon:
                 continue
             lane_j = vj.path.lane_at(vj.s)
             pos = self._pos_on(veh.path, lane_j, vj.s - vj.path.lane_start[lane_j])
             if pos is not None and pos < veh.s and not vj.changing(ts[0]):
                 continue
+            cands.append(j)
+        # one projection of every candidate onto the path of ``i``
+        s_proj = (project_points(veh.path.xy, veh.path.s, np.array([[self.vehs[j].x, self.vehs[j].y]
+                                                                   for j in cands]))[0] if cands else [])
+        for j, sp in zip(cands, s_proj):
+            vj = self.vehs[j]
             # side-lane traffic far enough behind brakes for the manoeuvre (it sees the ego in its lane)
-            s_proj, lat = project_points(veh.path.xy, veh.path.s, np.array([[vj.x, vj.y]]))
             heading_gap = abs(wrap_angle(vj.yaw - veh.yaw))
-            if heading_gap < 0.5 and s_proj[0] + vj.front + vj.v * 1.2 + 6.0 < veh.s - veh.back:
+            if heading_gap < 0.5 and sp + vj.front + vj.v * 1.2 + 6.0 < veh.s - veh.back:
                 continue
             sj = vj.s + vj.v * ts
             pj = vj.path.point(sj)
@@ -728,6 +757,7 @@ class ExpertWorld:
         ego_i = next((k for k, v in enumerate(self.vehs) if v.spec.is_ego), None)
         ego_lane = np.zeros(T, np.int64)
         ego_s = np.zeros(T)
+        trigger_s: dict = {}  # (id(path), pedestrian) -> (path, arc length of its start on the path)
         for step in range(T):
             t = step * DT
             # pedestrians
@@ -737,8 +767,11 @@ class ExpertWorld:
                 if ped_started[m] < 0:
                     if ped.trigger_distance is not None and ego_i is not None:
                         ev = self.vehs[ego_i]
-                        sp, _ = project_points(ev.path.xy, ev.path.s, ped.start[None])
-                        if sp[0] - ev.s < ped.trigger_distance:
+                        key = (id(ev.path), m)
+                        if key not in trigger_s:
+                            trigger_s[key] = (ev.path, float(project_points(ev.path.xy, ev.path.s,
+                                                                            ped.start[None])[0][0]))
+                        if trigger_s[key][1] - ev.s < ped.trigger_distance:
                             ped_started[m] = t
                     elif ped.trigger_distance is None and t >= ped.start_time:
                         ped_started[m] = t
@@ -837,7 +870,7 @@ class ExpertWorld:
         moving_ref = math.hypot(xa - xr, ya - yr) > 0.02
         if moving_ref:
             hr = math.atan2(ya - yr, xa - xr)
-        k_ref = float(np.interp(veh.s, veh.path.s, veh.path.curvature))
+        k_ref = veh.path.curvature1(veh.s)
         # steering law kappa = kappa_ref - k1 e_lat - k2 e_head, speed corrected by the along-track error
         dx, dy = veh.x - xr, veh.y - yr
         sh, ch = math.sin(hr), math.cos(hr)

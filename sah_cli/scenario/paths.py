@@ -78,6 +78,16 @@ class LanePath:
         h = hs[k] + u * (hs[k + 1] - hs[k])
         return xs[k] + u * (xs[k + 1] - xs[k]), ys[k] + u * (ys[k + 1] - ys[k]), math.remainder(h, math.tau)
 
+    @cached_property
+    def _curv_list(self) -> list:
+        return self.curvature.tolist()
+
+    def curvature1(self, s: float) -> float:
+        """Scalar fast path: the path curvature at arc length ``s`` (linear interpolation)."""
+        k, u = self._seg(s)
+        c = self._curv_list
+        return c[k] + u * (c[k + 1] - c[k])
+
     def lane_at(self, s: float) -> int:
         sl = self._lists[0]
         k = min(max(bisect.bisect_right(sl, s) - 1, 0), len(sl) - 1)

@@ -34,9 +34,14 @@ class RecipeRejected(Exception):
     """The sampled layout does not work (no fitting road, the expert fails); try another seed."""
 
 
-@lru_cache(maxsize=16)
 def town_map(town: str, seed: int) -> RoadMap:
-    return build_town(town, seed % TOWN_SEEDS)
+    """The town a recipe draws from ``seed`` (one of ``TOWN_SEEDS`` variants per town, cached)."""
+    return _town(town, seed % TOWN_SEEDS)
+
+
+@lru_cache(maxsize=16)
+def _town(town: str, variant: int) -> RoadMap:
+    return build_town(town, variant)
 
 
 @dataclass

@@ -294,9 +294,12 @@ def _density(rng, town, gap: tuple[float, float], name: str):
             cl = m.lanes[c]
             if cl.turn not in (TurnKind.LEFT, TurnKind.RIGHT):
                 continue
-            # lanes of the roadblock from which this turn cannot be made: the ego starts there
-            for other in rb.lanes:
-                if other != lid and not any(m.lanes[x].roadblock == cl.roadblock for x in m.lanes[other].successors):
+            # a neighbour lane from which this turn cannot be made: the ego starts there, one lane
+            # change away from the goal lane (as interPlan's goal lane next to the ego's)
+            for other in (ln.left, ln.right):
+                if other is None or other not in rb.lanes:
+                    continue
+                if not any(m.lanes[x].roadblock == cl.roadblock for x in m.lanes[other].successors):
                     cands.append((other, lid, c))
     ego_lane, target, conn = _pick(rng, cands)
     ln = m.lanes[ego_lane]
