@@ -27,11 +27,10 @@ COMMANDS: dict[str, str] = {
 }
 PENDING = {
     "train": "the diffusion model issue",
-    "simulate": "the closed-loop simulation issue",
     "ablate": "the SAH-Drive planner",
     "study": "the SAH-Drive planner",
     "profile": "the SAH-Drive planner",
-    "report": "the closed-loop simulation issue",
+    "report": "the reports issue",
 }
 
 
@@ -92,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         _parser().print_help()
         return 0
-    runner: dict[str, Callable] = {"scenarios": _run_scenarios}
+    runner: dict[str, Callable] = {"scenarios": _run_scenarios, "simulate": _run_simulate}
     try:
         if args.command not in runner:
             raise SahError(f"sah {args.command}: not implemented yet (comes with {PENDING[args.command]})")
@@ -120,6 +119,18 @@ def _run_scenarios(args) -> int:
         overrides.append(f"render={args.render.resolve()}")
     cfg = compose("scenarios", overrides)
     return run_scenarios(cfg)
+
+
+def _run_simulate(args) -> int:
+    from sah_cli.cli.simulate import default_out, run_simulate
+
+    overrides = list(args.overrides)
+    if args.split is not None:
+        overrides.insert(0, f"split={args.split}")
+    out = args.out if args.out is not None else default_out("simulate")
+    overrides.append(f"+out={Path(out).resolve()}")
+    cfg = compose("simulate", overrides)
+    return run_simulate(cfg)
 
 
 if __name__ == "__main__":

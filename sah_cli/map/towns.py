@@ -26,7 +26,9 @@ from sah_cli.geometry import (
 from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
 from sah_cli.types import TOWNS, SahError, TurnKind
 
-TOWN_GENERATOR_VERSION = "towns-1"
+TOWN_GENERATOR_VERSION = "towns-3"
+SHOULDER = 0.5  # [m] drivable shoulder beyond the outer lane boundaries
+JUNCTION_MARGIN = 8.0  # [m] junction mouth set back beyond the widest crossing road
 
 
 @dataclass(frozen=True)
@@ -153,12 +155,13 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
     # incident road ends per node: list of dicts (heading away from node, lanes in, lanes out, ...)
     ends: dict[tuple[int, int], list[dict]] = {n: [] for n in nodes}
 
-    # junction radius per node: half of the widest crossing road plus a corner margin
+    # junction radius per node: half of the widest crossing road plus a corner margin (8 m gives
+    # right turns from the kerb lane a radius of about 10 m, as urban corners)
     half_width = {n: 0.0 for n in nodes}
     for a, b, nl, _ in kept:
         half_width[a] = max(half_width[a], nl * w)
         half_width[b] = max(half_width[b], nl * w)
-    radius = {n: half_width[n] + 5.0 for n in nodes}
+    radius = {n: half_width[n] + JUNCTION_MARGIN for n in nodes}
 
     crosswalks: list[Polygon] = []
     carparks: list[Polygon] = []
@@ -327,9 +330,14 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
         kw["predecessors"] = tuple(kw["predecessors"])
         kw["successors"] = tuple(kw["successors"])
         lanes[lid] = Lane(**kw)
+    # the paved gutter/shoulder along each carriageway (nuPlan's road segments reach the kerb,
+    # beyond the outer lane boundaries)
+    shoulders = tuple(
+        shapely.union_all([lanes[lid].polygon for lid in rb.lanes]).buffer(SHOULDER, join_style="mitre")
+        for rb in bld.roadblocks.values() if not rb.is_connector)
     return RoadMap(name=f"{town}/{seed}", lanes=lanes, roadblocks=bld.roadblocks, intersections=intersections,
                    crosswalks=tuple(crosswalks), carparks=tuple(carparks), light_programs=programs,
-                   left_hand=style.left_hand)
+                   left_hand=style.left_hand, extra_drivable=shoulders)
 
 
 def _strip(ref: Array, s0: float, s1: float, lat0: float, lat1: float) -> Polygon:

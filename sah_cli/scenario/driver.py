@@ -29,6 +29,7 @@ from sah_cli.types import EGO_STATE_DIM, Behavior, LightState, StateIdx
 DT = 0.1
 REAR_FRAC = 0.218  # rear bumper -> rear axle, as a fraction of the length (Pacifica 1.127 / 5.176)
 CENTER_FRAC = 0.282  # rear axle -> box centre, as a fraction of the length (Pacifica 1.461 / 5.176)
+EGO_DECEL_MAX = 4.0  # [m/s^2] (comfort bound: 4.05)
 BLOCKING_LATERAL = 1.45  # [m] an object nearer than this to a lane centreline blocks the lane
 PACIFICA = dict(length=5.176, width=2.297, height=1.777, wheelbase=3.089)
 
@@ -807,7 +808,9 @@ class ExpertWorld:
                 gap, v_lead = self._lead(i, veh, occ, t, step)
                 a = float(idm_accel(np.array(veh.v), np.array(self._v0(veh)), np.array(gap), np.array(v_lead),
                                     self._idm_params(veh)))
-                acc[i] = np.clip(a, -6.0, veh.spec.params.a_max)
+                # the ego brakes like a careful driver (its log is scored for comfort); traffic can
+                # brake harder
+                acc[i] = np.clip(a, -EGO_DECEL_MAX if veh.spec.is_ego else -6.0, veh.spec.params.a_max)
             # record, then integrate the reference and track it with the bicycle
             for i, veh in enumerate(self.vehs):
                 rec[i, step] = [veh.x, veh.y, veh.yaw, veh.v, veh.a, veh.steer, float(veh.valid)]

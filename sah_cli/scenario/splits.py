@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sah_cli.scenario.io import load_scenario, read_metadata, save_scenario
-from sah_cli.scenario.recipes import ALL_TYPES, GENERATOR_VERSION, generate
+from sah_cli.scenario.recipes import ALL_TYPES, GENERATOR_VERSION, TOWN_CHOICES, generate
 from sah_cli.scenario.scenario import Scenario
 from sah_cli.types import LONG_TAIL_TYPES, NUPLAN_TYPES, SahError
 
@@ -30,6 +30,8 @@ class SplitSpec:
     types: tuple[str, ...]
     per_type: int
     seed_base: int
+    town: str | None = None  # every scenario in this town (the single-city training pools)
+    kind: str = "benchmark"  # "benchmark" (simulated and scored) or "training" (a log pool)
 
     def __post_init__(self) -> None:
         if self.per_type < 1:
@@ -58,6 +60,23 @@ SPLITS: dict[str, SplitSpec] = {
     "test14-random": SplitSpec("test14-random", NUPLAN_TYPES, 20, 300_000),
     "test14-hard-pool": SplitSpec("test14-hard-pool", NUPLAN_TYPES, 100, 400_000),
 }
+
+
+def _pool_types(town: str | None) -> tuple[str, ...]:
+    return tuple(t for t in NUPLAN_TYPES if town is None or town in TOWN_CHOICES[t])
+
+
+#: Training log pools: regular-type logs (2 s + 15 s, i.e. 71 windows of 2 s + 8 s each at a
+#: 0.1 s stride). Sizes in the ratio 8 : 33 : 36 as the paper's 7.96 / 32.56 / 35.54 GB:
+#: mini 14 x 16 = 224 logs (all four towns, 15,904 windows), singapore 13 x 71 = 923 logs,
+#: boston 11 x 92 = 1,012 logs (the types each city has).
+POOLS: dict[str, SplitSpec] = {
+    "mini": SplitSpec("mini", _pool_types(None), 16, 500_000, kind="training"),
+    "singapore": SplitSpec("singapore", _pool_types("singapore"), 71, 600_000, town="singapore",
+                           kind="training"),
+    "boston": SplitSpec("boston", _pool_types("boston"), 92, 700_000, town="boston", kind="training"),
+}
+SPLITS.update(POOLS)
 NOT_YET = {"test14-hard": "test14-hard is mined from test14-hard-pool by PDM-Closed, which is not implemented yet"}
 
 
@@ -73,7 +92,7 @@ def split_spec(name: str, per_type: int | None = None, types: tuple[str, ...] | 
         raise SahError(f"unknown split '{name}'; valid splits: {', '.join([*SPLITS, *NOT_YET])}")
     spec = SPLITS[name]
     return SplitSpec(spec.name, tuple(types) if types else spec.types,
-                     spec.per_type if per_type is None else int(per_type), spec.seed_base)
+                     spec.per_type if per_type is None else int(per_type), spec.seed_base, spec.town, spec.kind)
 
 
 def default_cache_dir() -> Path:
@@ -86,12 +105,12 @@ def cache_file(cache: Path, scenario_id: str) -> Path:
     return cache / split / f"{stype}__{idx}.mcap"
 
 
-def _generate_one(args: tuple[str, str, int, str]) -> dict:
+def _generate_one(args: tuple[str, str, int, str, str | None]) -> dict:
     """Worker: generate one scenario, save it, return its listing row."""
-    scenario_id, stype, seed, cache = args
+    scenario_id, stype, seed, cache, town = args
     import numpy as np  # noqa: F401  (imported in the worker for its own thread settings)
 
-    sc = generate(stype, scenario_id, seed)
+    sc = generate(stype, scenario_id, seed, town=town)
     path = cache_file(Path(cache), scenario_id)
     save_scenario(sc, path, generator_version=GENERATOR_VERSION)
     return listing_row(sc)
@@ -154,7 +173,7 @@ def ensure_split(spec: SplitSpec, cache_dir: Path | None = None, workers: int | 
     if todo:
         workers = workers or min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                  else (os.cpu_count() or 1))
-        args = [(sid, t, seed, str(cache)) for sid, t, seed in todo]
+        args = [(sid, t, seed, str(cache), spec.town) for sid, t, seed in todo]
         try:
             if workers <= 1:
                 results: Iterator[dict] = map(_generate_one, args)

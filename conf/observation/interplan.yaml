@@ -1,0 +1,9 @@
+# interPlan's IDM agents with behaviours (assertive / cautious / mixed) and triggered pedestrians
+name: interplan
+config:
+  target_velocity: 10.0
+  min_gap: 1.0
+  headway: 1.5
+  accel_max: 1.0
+  decel_max: 2.0
+  radius: 100.0

@@ -1,0 +1,2 @@
+# Diffusion-ES baseline: not implemented yet (its own issue)
+name: diffusion_es

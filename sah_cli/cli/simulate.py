@@ -1,0 +1,119 @@
+"""``sah simulate``: run every scenario of a split with a planner; write results and a summary."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from sah_cli.types import SahError
+
+
+def default_out(command: str) -> Path:
+    return Path("outputs") / command / _dt.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+
+
+def _validate(cfg: DictConfig) -> None:
+    if cfg.max_steps is not None and int(cfg.max_steps) < 1:
+        raise SahError(f"max_steps must be >= 1, got {cfg.max_steps}")
+    if cfg.split.limit is not None and int(cfg.split.limit) < 1:
+        raise SahError(f"split.limit must be >= 1, got {cfg.split.limit}")
+    if cfg.worker.name not in ("sequential", "process", "ray"):
+        raise SahError(f"unknown worker '{cfg.worker.name}'; valid: sequential, process, ray")
+    if cfg.worker.get("workers") is not None and int(cfg.worker.workers) < 1:
+        raise SahError(f"worker.workers must be >= 1, got {cfg.worker.workers}")
+
+
+def build_tasks(cfg: DictConfig, rows: list[dict], cache: Path) -> list:
+    from sah_cli.experiments.runner import Task, config_hash
+    from sah_cli.scenario.splits import cache_file
+
+    planner = OmegaConf.to_container(cfg.planner, resolve=True)
+    observation = OmegaConf.to_container(cfg.observation, resolve=True)
+    key = {"planner": planner, "observation": observation, "controller": cfg.controller.name,
+           "max_steps": cfg.max_steps, "seed": cfg.seed, "logs": bool(cfg.logs)}
+    h = config_hash(key)
+    out = Path(cfg.out)
+    return [Task(scenario_id=r["id"], scenario_type=r["type"], scenario_file=str(cache_file(cache, r["id"])),
+                 split=cfg.split.name, planner=planner, observation=observation, controller=cfg.controller.name,
+                 config_hash=h, logs_dir=str(out / "logs") if cfg.logs else None,
+                 max_steps=cfg.max_steps, seed=int(cfg.seed)) for r in rows]
+
+
+def run_simulate(cfg: DictConfig) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from sah_cli.experiments.runner import collect_rows, result_columns, run_tasks
+    from sah_cli.planners.registry import check_planner
+    from sah_cli.reports.tables import markdown_table, write_results, write_summary
+    from sah_cli.scenario.splits import default_cache_dir, ensure_split, select_rows, split_spec
+
+    _validate(cfg)
+    check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
+    spec = split_spec(cfg.split.name, per_type=cfg.split.per_type)
+    if spec.kind != "benchmark":
+        raise SahError(f"split '{spec.name}' is a training log pool; simulate a benchmark split "
+                       "(interplan, val14, test14-random, test14-hard)")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    log = logging.getLogger("sah.simulate")
+    log.handlers.clear()
+    handler = logging.FileHandler(out / "simulate.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.info("split=%s planner=%s observation=%s controller=%s worker=%s", spec.name, cfg.planner.name,
+             cfg.observation.name, cfg.controller.name, cfg.worker.name)
+
+    err = Console(stderr=True)
+    cache = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir()
+    with Progress(TextColumn(f"generating {spec.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err, transient=True) as bar:
+        gen = bar.add_task("gen", total=len(spec.entries()))
+        rows = ensure_split(spec, cache, progress=lambda d, t: bar.update(gen, completed=d, total=t))
+    rows = select_rows(rows, cfg.split.limit, None)
+    tasks = build_tasks(cfg, rows, cache)
+    columns = result_columns()
+    scores: list[float] = []
+
+    with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("score {task.fields[score]}"), TimeElapsedColumn(), console=err) as bar:
+        job = bar.add_task(f"{spec.name} {cfg.planner.name}", total=len(tasks), score="-")
+
+        def progress(row, done, total):
+            if row is not None:
+                scores.append(row["score"] if row["status"] == "ok" else 0.0)
+                if row["status"] != "ok":
+                    log.warning("%s failed: %s", row["scenario_id"], row["error"])
+                else:
+                    log.info("%s score %.1f", row["scenario_id"], row["score"])
+            bar.update(job, completed=done, total=total,
+                       score=f"{sum(scores) / len(scores):.1f}" if scores else "-")
+
+        try:
+            results = run_tasks(tasks, out, OmegaConf.to_container(cfg.worker, resolve=True),
+                                resume=bool(cfg.resume), progress=progress)
+        except KeyboardInterrupt:
+            done = collect_rows(out, tasks)
+            if done:
+                df = write_results(out, done, columns)
+                write_summary(out, df, f"{spec.name} / {cfg.planner.name} (partial: {len(done)} of {len(tasks)})")
+            log.warning("interrupted after %d of %d scenarios", len(done), len(tasks))
+            err.print(f"interrupted: {len(done)} of {len(tasks)} scenarios kept in {out} (re-run to finish)")
+            raise
+    df = write_results(out, results, columns)
+    summ = write_summary(out, df, f"{spec.name} / {cfg.planner.name} / {df['observation'].iloc[0]}"
+                         if len(df) else spec.name)
+    failed = int((df["status"] != "ok").sum())
+    log.info("finished: %d scenarios, %d failed, overall %.2f", len(df), failed,
+             float(summ["score"].iloc[-1]) if len(summ) else float("nan"))
+    print(markdown_table(summ), end="")
+    err.print(f"results in {out}  ({len(df)} scenarios, {failed} failed)")
+    if failed:
+        first = df[df["status"] != "ok"].iloc[0]
+        err.print(f"[yellow]warning:[/] {failed} scenario(s) failed, e.g. {first['scenario_id']}: {first['error']}")
+    return 0

@@ -1,0 +1,295 @@
+"""Scenarios x planner -> results: the experiment runner behind ``sah simulate``.
+
+Each scenario is one task: load it from the scenario cache, build a fresh planner, observation
+and controller, run the closed loop, score it. A task never raises: a scenario that crashes is a
+row with ``status=failed`` and its error. Rows are written atomically, one JSON file per scenario
+under ``<out>/rows/``, so an interrupted run loses nothing; a re-run with the same ``--out`` and
+the same configuration skips the scenarios already there.
+
+Workers: ``sequential`` (in this process), ``process`` (a process pool, one torch thread per
+worker), ``ray`` (optional). Results do not depend on the worker: every task is deterministic
+given its scenario and the configuration.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sah_cli.types import LONG_TAIL_TYPES, SahError
+
+ROW_DIR = "rows"
+BASE_COLUMNS = ("scenario_id", "scenario_type", "split", "town", "planner", "observation", "controller",
+                "score", "status", "error")
+TIMING_COLUMNS = ("planner_ms_mean", "planner_ms_median", "planner_ms_max", "planner_calls",
+                  "sim_overhead_ms", "learning_rate", "steps", "ended_early", "wall_s")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One scenario to simulate (plain values only: it crosses process boundaries)."""
+
+    scenario_id: str
+    scenario_type: str
+    scenario_file: str
+    split: str
+    planner: dict
+    observation: dict
+    controller: str
+    config_hash: str
+    logs_dir: str | None = None
+    max_steps: int | None = None
+    seed: int = 0
+
+
+def config_hash(cfg: dict) -> str:
+    """Hash of everything that changes a result row (planner, observation, controller, seed...)."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def resolve_observation(name: str, scenario_type: str) -> str:
+    """``auto``: interPlan agents for long-tail types (interPlan's default), log replay otherwise."""
+    if name == "auto":
+        return "interplan" if scenario_type in LONG_TAIL_TYPES else "nonreactive"
+    return name
+
+
+def benchmark_for(scenario_type: str) -> str:
+    return "interplan" if scenario_type in LONG_TAIL_TYPES else "nuplan"
+
+
+def result_columns() -> tuple[str, ...]:
+    from sah_cli.metrics import RESULT_KEYS
+
+    return BASE_COLUMNS + tuple(k for k in RESULT_KEYS if k != "score") + TIMING_COLUMNS
+
+
+def _failed_row(task: Task, error: str, observation: str, town: str = "", wall: float = 0.0) -> dict:
+    row = {c: float("nan") for c in result_columns()}
+    row.update(scenario_id=task.scenario_id, scenario_type=task.scenario_type, split=task.split, town=town,
+               planner=task.planner.get("name"), observation=observation, controller=task.controller,
+               status="failed", error=error, planner_calls=0, steps=0, ended_early=False, wall_s=wall)
+    return row
+
+
+def simulate_task(task: Task) -> dict:
+    """Run one scenario and return its result row (never raises for a scenario's own failure)."""
+    from sah_cli.metrics import evaluate
+    from sah_cli.planners.registry import build_planner
+    from sah_cli.scenario.io import load_scenario
+    from sah_cli.sim.controllers import build_controller
+    from sah_cli.sim.loop import run_scenario
+    from sah_cli.sim.observations import build_observation
+
+    t0 = time.perf_counter()
+    obs_name = resolve_observation(task.observation.get("name", "auto"), task.scenario_type)
+    town = ""
+    try:
+        sc = load_scenario(Path(task.scenario_file))
+        town = sc.town
+        planner = build_planner(task.planner, sc)
+        obs_params = {k: v for k, v in task.observation.items() if k != "name"}
+        if obs_name == "nonreactive":
+            obs_params = {}
+        observation = build_observation(obs_name, **obs_params)
+        controller = build_controller(task.controller)
+        run, info = run_scenario(sc, planner, observation, controller, max_steps=task.max_steps,
+                                 keep_trajectories=task.logs_dir is not None)
+        metrics = evaluate(sc, run, benchmark=benchmark_for(sc.type))
+        if task.logs_dir is not None:
+            _write_log(task, sc, run, info, obs_name, metrics)
+    except SahError as exc:
+        return _failed_row(task, str(exc), obs_name, town, time.perf_counter() - t0)
+    except Exception as exc:  # a bug in a planner/metric must not stop the other scenarios
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        return _failed_row(task, f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})",
+                           obs_name, town, time.perf_counter() - t0)
+    ms = np.asarray(info.planner_ms) if info.planner_ms else np.array([np.nan])
+    row = {c: float("nan") for c in result_columns()}
+    row.update({k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
+                for k, v in metrics.items()})
+    row.update(
+        scenario_id=sc.id, scenario_type=sc.type, split=task.split, town=sc.town, planner=task.planner.get("name"),
+        observation=obs_name, controller=task.controller, score=100.0 * float(metrics["score"]), status="ok",
+        error="", planner_ms_mean=float(ms.mean()), planner_ms_median=float(np.median(ms)),
+        planner_ms_max=float(ms.max()), planner_calls=info.planner_calls,
+        sim_overhead_ms=float(np.median(info.overhead_ms)) if info.overhead_ms else float("nan"),
+        learning_rate=info.mode_fraction("learning"), steps=run.num_steps - 1, ended_early=bool(run.ended_early),
+        wall_s=time.perf_counter() - t0,
+    )
+    return row
+
+
+def _write_log(task: Task, sc, run, info, obs_name: str, metrics: dict) -> None:
+    try:
+        from sah_cli.sim.simlog import write_sim_log
+    except ImportError:
+        raise SahError("logs=true: simulation logs are not implemented yet") from None
+    path = Path(task.logs_dir) / f"{task.scenario_id.replace('/', '__')}.mcap"
+    write_sim_log(path, sc, run, info, planner=str(task.planner.get("name")), observation=obs_name, metrics=metrics)
+
+
+# ---------------------------------------------------------------------------- results store
+def row_path(out: Path, scenario_id: str) -> Path:
+    return out / ROW_DIR / f"{scenario_id.replace('/', '__')}.json"
+
+
+def write_row(out: Path, row: dict, cfg_hash: str) -> None:
+    """Atomically write one row (``cfg_hash`` ties it to the configuration that produced it)."""
+    path = row_path(out, row["scenario_id"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+
+    def clean(v):
+        if isinstance(v, (np.floating, np.integer)):
+            v = v.item()
+        if isinstance(v, float) and not np.isfinite(v):
+            return None if np.isnan(v) else ("inf" if v > 0 else "-inf")
+        return v
+
+    tmp.write_text(json.dumps({"config_hash": cfg_hash, "row": {k: clean(v) for k, v in row.items()}}))
+    os.replace(tmp, path)
+
+
+def read_row(out: Path, scenario_id: str, cfg_hash: str) -> dict | None:
+    """The stored row of a scenario, or None when missing, unreadable or from another config."""
+    path = row_path(out, scenario_id)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if data.get("config_hash") != cfg_hash:
+        return None
+    row = data["row"]
+    for k, v in row.items():
+        if v is None:
+            row[k] = float("nan")
+        elif v in ("inf", "-inf"):
+            row[k] = float(v)
+    return row
+
+
+# ---------------------------------------------------------------------------- execution
+def _init_worker() -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+
+
+def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> None:
+    """Run ``tasks`` with the configured worker, calling ``on_row`` as each finishes."""
+    name = worker.get("name", "process")
+    if name == "sequential" or len(tasks) <= 1 and name != "ray":
+        for t in tasks:
+            on_row(simulate_task(t))
+        return
+    if name == "process":
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        n = worker.get("workers") or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                      else (os.cpu_count() or 1))
+        n = max(1, min(int(n), len(tasks)))
+        with ProcessPoolExecutor(max_workers=n, initializer=_init_worker) as pool:
+            pending = {pool.submit(simulate_task, t): t for t in tasks}
+            try:
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        task = pending.pop(fut)
+                        try:
+                            row = fut.result()
+                        except Exception as exc:  # the worker process died (memory, signal)
+                            row = _failed_row(task, f"worker crashed: {type(exc).__name__}: {exc}",
+                                              task.observation.get("name", "auto"))
+                        on_row(row)
+            except KeyboardInterrupt:
+                for fut in pending:
+                    fut.cancel()
+                raise
+        return
+    if name == "ray":
+        _execute_ray(tasks, worker, on_row)
+        return
+    raise SahError(f"unknown worker '{name}'; valid: sequential, process, ray")
+
+
+def _execute_ray(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise SahError("worker=ray needs Ray, which is not installed: pip install '.[ray]'") from None
+    if not ray.is_initialized():
+        kwargs = {"address": worker.get("address")} if worker.get("address") else {}
+        if worker.get("num_cpus") and not worker.get("address"):
+            kwargs["num_cpus"] = int(worker["num_cpus"])
+        try:
+            ray.init(ignore_reinit_error=True, log_to_driver=False, **kwargs)
+        except Exception as exc:
+            raise SahError(f"worker=ray: cannot start or reach Ray ({exc})") from None
+
+    @ray.remote(num_cpus=1)
+    def _remote(task: Task) -> dict:
+        _init_worker()
+        return simulate_task(task)
+
+    refs = {_remote.remote(t): t for t in tasks}
+    while refs:
+        done, _ = ray.wait(list(refs), num_returns=1)
+        for ref in done:
+            task = refs.pop(ref)
+            try:
+                row = ray.get(ref)
+            except Exception as exc:
+                row = _failed_row(task, f"ray task failed: {type(exc).__name__}: {exc}",
+                                  task.observation.get("name", "auto"))
+            on_row(row)
+
+
+def run_tasks(tasks: list[Task], out: Path, worker: dict, *, resume: bool = True,
+              progress: Callable[[dict | None, int, int], None] | None = None) -> list[dict]:
+    """Run every task not already finished in ``out``; return all rows in task order.
+
+    ``progress(row, done, total)`` is called once at the start (row None) and after each row.
+    """
+    rows: dict[str, dict] = {}
+    todo = []
+    for t in tasks:
+        old = read_row(out, t.scenario_id, t.config_hash) if resume else None
+        if old is not None:
+            rows[t.scenario_id] = old
+        else:
+            todo.append(t)
+    hashes = {t.scenario_id: t.config_hash for t in tasks}
+    if progress:
+        progress(None, len(rows), len(tasks))
+
+    def on_row(row: dict) -> None:
+        write_row(out, row, hashes[row["scenario_id"]])
+        rows[row["scenario_id"]] = row
+        if progress:
+            progress(row, len(rows), len(tasks))
+
+    execute(todo, worker, on_row)
+    return [rows[t.scenario_id] for t in tasks if t.scenario_id in rows]
+
+
+def collect_rows(out: Path, tasks: Iterable[Task]) -> list[dict]:
+    """The rows already stored in ``out`` for ``tasks`` (after an interruption)."""
+    found = []
+    for t in tasks:
+        r = read_row(out, t.scenario_id, t.config_hash)
+        if r is not None:
+            found.append(r)
+    return found

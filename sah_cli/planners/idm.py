@@ -1,0 +1,197 @@
+"""``idm``: nuPlan's IDM planner - the intelligent driver model along the route centerline.
+
+At the first call the planner fixes its path: the lane the ego is in, followed along the route's
+roadblocks (it never changes lanes; where the route needs a lane change the path ends and the
+planner stops there), then on along the straightest successors. At every call it finds the
+nearest object whose box touches the path corridor (ego half width) ahead of the ego - vehicles,
+pedestrians, bicycles, static objects, and red-light connectors on the path - and integrates IDM
+with forward Euler for 16 samples of 0.5 s (8 s). Objects are held at their current position
+(nuPlan's static occupancy map); their speed along the path enters IDM as the lead's speed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sah_cli.geometry import box_corners, project_points
+from sah_cli.map.model import RoadMap
+from sah_cli.scenario.paths import LanePath, build_path, follow_route
+from sah_cli.sim.types import PACIFICA, PlannerInitialization, PlannerInput, Trajectory
+from sah_cli.types import LightState, StateIdx, TurnKind
+
+
+@dataclass(frozen=True)
+class IDMPlannerConfig:
+    """nuPlan's ``idm_planner.yaml`` constants."""
+
+    target_velocity: float = 10.0  # [m/s] used where the map has no speed limit
+    use_speed_limit: bool = True  # drive at the lane's speed limit where there is one
+    min_gap_to_lead_agent: float = 1.0  # [m]
+    headway_time: float = 1.5  # [s]
+    accel_max: float = 1.0  # [m/s^2]
+    decel_max: float = 3.0  # [m/s^2]
+    exponent: float = 4.0
+    samples: int = 16
+    sample_interval: float = 0.5  # [s]
+    path_extension: float = 150.0  # [m] straight-ahead continuation after the route
+
+    def __post_init__(self) -> None:
+        for name in ("target_velocity", "headway_time", "accel_max", "decel_max", "sample_interval"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"idm planner: {name} must be positive, got {getattr(self, name)}")
+        if self.min_gap_to_lead_agent < 0 or self.samples < 1:
+            raise ValueError("idm planner: min_gap_to_lead_agent must be >= 0 and samples >= 1")
+
+
+def idm_step(v: float, v0: float, gap: float, v_lead: float, cfg: IDMPlannerConfig) -> float:
+    """IDM acceleration [m/s^2] (clipped to [-decel_max, accel_max])."""
+    v0 = max(v0, 0.1)
+    s_star = cfg.min_gap_to_lead_agent + max(0.0, v * cfg.headway_time
+                                             + v * (v - v_lead) / (2.0 * np.sqrt(cfg.accel_max * cfg.decel_max)))
+    gap = max(gap, 1e-3)
+    a = cfg.accel_max * (1.0 - (max(v, 0.0) / v0) ** cfg.exponent - (s_star / gap) ** 2)
+    return float(np.clip(a, -cfg.decel_max, cfg.accel_max))
+
+
+def _straightest(road_map: RoadMap, lane_id: int, exclude: set[int]) -> int | None:
+    succ = [s for s in road_map.lanes[lane_id].successors if s not in exclude]
+    if not succ:
+        return None
+    rank = {TurnKind.STRAIGHT: 0, TurnKind.NONE: 0, TurnKind.RIGHT: 1, TurnKind.LEFT: 1, TurnKind.UTURN: 2}
+    return min(succ, key=lambda s: (rank.get(road_map.lanes[s].turn, 3), s))
+
+
+def route_path(road_map: RoadMap, ego_state: np.ndarray, route: tuple[int, ...], extension: float) -> LanePath:
+    """The lane path the ego follows: its lane along the route, then the straightest successors."""
+    xy = ego_state[:2]
+    on_route = [lid for lid in road_map.lanes_containing(xy) if road_map.lanes[lid].roadblock in route]
+    start = None
+    if on_route:
+        start = min(on_route, key=lambda lid: abs(np.remainder(
+            road_map.lanes[lid].headings[int(project_points(road_map.lanes[lid].centerline, road_map.lanes[lid].s,
+                                                             xy[None])[0][0] // 1e9)] - ego_state[2] + np.pi,
+            2 * np.pi) - np.pi))
+        start = road_map.lane_at(xy, float(ego_state[StateIdx.YAW])) if start is None else start
+    if start is None:
+        start = road_map.lane_at(xy, float(ego_state[StateIdx.YAW]), max_dist=10.0)
+    if start is None:
+        raise ValueError("idm planner: the ego is not near any lane")
+    if road_map.lanes[start].roadblock in route:
+        lanes, kind = follow_route(road_map, start, list(route), 0.0)
+    else:
+        lanes, kind = [start], "exit"
+    if kind == "exit":
+        length = sum(road_map.lanes[lid].length for lid in lanes)
+        extra, seen = 0.0, set(lanes)
+        while extra < extension:
+            nxt = _straightest(road_map, lanes[-1], seen)
+            if nxt is None:
+                break
+            lanes.append(nxt)
+            seen.add(nxt)
+            extra += road_map.lanes[nxt].length
+        del length
+    return build_path(road_map, lanes, kind)
+
+
+class IDMPlanner:
+    """nuPlan's IDM planner (see the module docstring)."""
+
+    name = "idm"
+
+    def __init__(self, config: IDMPlannerConfig | None = None) -> None:
+        self.cfg = config or IDMPlannerConfig()
+        self.path: LanePath | None = None
+        self.route: tuple[int, ...] = ()
+
+    def initialize(self, init: PlannerInitialization) -> None:
+        self.path = None
+        self.route = init.route
+        self.map = init.map
+
+    def _obstacles(self, inp: PlannerInput, s_ego: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc lengths of the rear ``[M]`` and front ``[M]`` edges and speeds along the path ``[M]``
+        of everything touching the corridor ahead of the ego."""
+        path = self.path
+        half = PACIFICA.half_width
+        out_s, out_e, out_v = [], [], []
+        ag = inp.agents
+        if len(ag):
+            st = ag.states
+            # Shape: (N, 4, 2) object corners, projected on the path.
+            corners = box_corners(st[:, 0], st[:, 1], st[:, 2], ag.size[:, 0], ag.size[:, 1])
+            near = np.hypot(st[:, 0] - inp.ego_state[0], st[:, 1] - inp.ego_state[1]) < 120.0
+            if near.any():
+                c = corners[near].reshape(-1, 2)
+                s_c, lat_c = project_points(path.xy, path.s, c)
+                s_c, lat_c = s_c.reshape(-1, 4), lat_c.reshape(-1, 4)
+                # a box touches the corridor when its corners straddle it or one lies inside it
+                inside = (np.abs(lat_c) < half).any(1) | ((lat_c.max(1) > -half) & (lat_c.min(1) < half)
+                                                          & (np.sign(lat_c.max(1)) != np.sign(lat_c.min(1))))
+                on_path = (s_c.max(1) > 0.0) & (s_c.min(1) < path.length - 1e-3)
+                keep = inside & on_path
+                idx = np.flatnonzero(near)[keep]
+                heading = path.heading_at(s_c[keep].min(1))
+                v_along = st[idx, 3] * np.cos(heading) + st[idx, 4] * np.sin(heading)
+                out_s += list(s_c[keep].min(1))
+                out_e += list(s_c[keep].max(1))
+                out_v += list(np.maximum(v_along, 0.0))
+        # red lights: stop before a red connector on the path
+        for lid in path.lanes:
+            lane = self.map.lanes[lid]
+            start = path.lane_start[lid]
+            if start < s_ego - 1.0 or not lane.is_connector or lane.light_group is None:
+                continue
+            if inp.light_states.get(lane.light_group) == LightState.RED:
+                out_s.append(start)
+                out_e.append(start + lane.length)
+                out_v.append(0.0)
+        if path.end_kind == "blocked":
+            out_s.append(path.length)
+            out_e.append(path.length + 1e3)
+            out_v.append(0.0)
+        return (np.asarray(out_s, dtype=np.float64), np.asarray(out_e, dtype=np.float64),
+                np.asarray(out_v, dtype=np.float64))
+
+    def _target(self, s: float) -> float:
+        cfg = self.cfg
+        if cfg.use_speed_limit:
+            k = int(np.clip(np.searchsorted(self.path.s, s), 0, len(self.path.s) - 1))
+            limit = self.path.speed_limit[k]
+            if np.isfinite(limit) and limit > 0:
+                return float(limit)
+        return cfg.target_velocity
+
+    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
+        cfg = self.cfg
+        ego = inp.ego_state
+        if self.path is None:
+            self.path = route_path(inp.map, ego, self.route, cfg.path_extension)
+        path = self.path
+        s = float(project_points(path.xy, path.s, ego[None, :2])[0][0])
+        v = float(max(ego[StateIdx.VX], 0.0))
+        obs_s, obs_e, obs_v = self._obstacles(inp, s)
+        front = PACIFICA.front_length
+        out = [(s, v)]
+        for _ in range(cfg.samples):
+            # objects whose far edge the front bumper has not passed (an overlapped one stays the lead)
+            ahead = obs_e > s + front
+            if ahead.any():
+                j = int(np.argmin(np.where(ahead, obs_s, np.inf)))
+                gap, v_lead = float(obs_s[j] - (s + front)), float(obs_v[j])
+            else:
+                gap, v_lead = path.length - (s + front) + 1e3, 0.0
+            a = idm_step(v, self._target(s), gap, v_lead, cfg)
+            dt = cfg.sample_interval
+            s = min(s + max(v * dt, 0.0), path.length)
+            v = max(v + a * dt, 0.0)
+            out.append((s, v))
+        s_arr = np.array([p[0] for p in out])
+        xy = path.point(s_arr)
+        yaw = path.heading_at(s_arr)
+        states = np.zeros((len(out), 11))
+        states[:, StateIdx.X], states[:, StateIdx.Y], states[:, StateIdx.YAW] = xy[:, 0], xy[:, 1], yaw
+        states[:, StateIdx.VX] = [p[1] for p in out]
+        return Trajectory(states=states, dt=cfg.sample_interval)

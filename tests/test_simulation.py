@@ -1,0 +1,253 @@
+"""The closed loop, the IDM / log-replay planners, the runner and `sah simulate`."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sah_cli.cli.main import main
+from sah_cli.experiments.runner import Task, config_hash, read_row, run_tasks, simulate_task
+from sah_cli.metrics import RESULT_KEYS
+from sah_cli.planners.idm import IDMPlanner, IDMPlannerConfig, idm_step
+from sah_cli.planners.log_replay import LogReplayPlanner
+from sah_cli.planners.registry import build_planner
+from sah_cli.reports.tables import summary_frame
+from sah_cli.scenario.scenario import HISTORY_STEPS
+from sah_cli.scenario.splits import cache_file
+from sah_cli.sim.controllers import build_controller
+from sah_cli.sim.loop import PlannerError, run_scenario
+from sah_cli.sim.observations import build_observation
+from sah_cli.sim.types import AgentFrame, PlannerInput, Trajectory
+from sah_cli.types import SahError, StateIdx
+
+
+class _Spy:
+    """Records what the loop gives the planner; drives like the expert."""
+
+    name = "spy"
+
+    def __init__(self, scenario):
+        self.inner = LogReplayPlanner(scenario)
+        self.inputs: list[PlannerInput] = []
+
+    def initialize(self, init):
+        self.init = init
+
+    def compute_trajectory(self, inp):
+        self.inputs.append(inp)
+        return self.inner.compute_trajectory(inp)
+
+
+def test_loop_gives_the_planner_only_the_present(small_val14):
+    sc = small_val14[3]  # stopping_with_lead
+    spy = _Spy(sc)
+    run, info = run_scenario(sc, spy, build_observation("nonreactive"), build_controller("two_stage"), max_steps=40)
+    assert len(spy.inputs) == 40 == info.planner_calls
+    assert run.num_steps == 41 and run.agents.num_steps == 41
+    first = spy.inputs[0]
+    assert first.iteration == 0 and first.ego_history.shape == (21, 11)
+    np.testing.assert_allclose(first.ego_history, sc.ego[: HISTORY_STEPS + 1])
+    for inp in spy.inputs:
+        c = inp.ego_state[:2]
+        if len(inp.agents):
+            assert np.hypot(*(inp.agents.states[:, :2] - c).T).max() <= 100.0 + 3.0
+        assert not inp.ego_history.flags.writeable  # frozen: the planner cannot change the simulator
+    # the simulated history grows by the controller's states, not by the log
+    np.testing.assert_allclose(spy.inputs[10].ego_history[-1], run.ego[10])
+    assert all(ms >= 0 for ms in info.planner_ms)
+
+
+def test_long_tail_run_stops_at_the_goal(small_interplan):
+    sc = small_interplan[5]  # low_traffic_density: the expert reaches the goal lane
+    run, _ = run_scenario(sc, LogReplayPlanner(sc), build_observation("interplan"), build_controller("two_stage"))
+    assert run.num_steps <= sc.num_steps - HISTORY_STEPS
+    if run.ended_early:
+        assert run.num_steps < sc.num_steps - HISTORY_STEPS
+
+
+class _Broken:
+    name = "broken"
+
+    def __init__(self, kind):
+        self.kind = kind
+
+    def initialize(self, init):
+        pass
+
+    def compute_trajectory(self, inp):
+        if self.kind == "raise":
+            raise ZeroDivisionError("boom")
+        st = np.tile(inp.ego_state, (10, 1))
+        st[5, 0] = np.nan
+        return Trajectory(states=st)
+
+
+@pytest.mark.parametrize("kind, text", [("raise", "ZeroDivisionError"), ("nan", "non-finite")])
+def test_planner_failures_are_errors_not_crashes(small_val14, kind, text):
+    with pytest.raises(PlannerError, match=text):
+        run_scenario(small_val14[0], _Broken(kind), build_observation("nonreactive"), build_controller("two_stage"))
+
+
+# ---------------------------------------------------------------------------- IDM planner
+def test_idm_formula_free_road_and_close_lead():
+    cfg = IDMPlannerConfig()
+    assert idm_step(0.0, 10.0, 1e9, 0.0, cfg) == pytest.approx(1.0)  # accel_max from standstill
+    assert idm_step(10.0, 10.0, 1e9, 10.0, cfg) == pytest.approx(0.0, abs=1e-9)  # at the target speed
+    assert idm_step(10.0, 10.0, 2.0, 0.0, cfg) == -3.0  # clipped to decel_max
+    with pytest.raises(ValueError):
+        IDMPlannerConfig(headway_time=-1.0)
+
+
+def _idm_input(sc, agents=None, lights=None):
+    return PlannerInput(iteration=0, time_s=0.0, ego_history=sc.ego[: HISTORY_STEPS + 1],
+                        agents=agents if agents is not None else AgentFrame.empty(),
+                        light_states=lights if lights is not None else {}, map=sc.map, route=sc.route, goal=sc.goal)
+
+
+def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
+    sc = small_val14[5]  # high_magnitude_speed: a free road
+    planner = IDMPlanner()
+    from sah_cli.sim.types import PlannerInitialization
+
+    planner.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
+    free = planner.compute_trajectory(_idm_input(sc))
+    assert free.states.shape == (17, 11) and free.dt == 0.5
+    assert np.all(np.diff(np.hypot(*np.diff(free.states[:, :2], axis=0).T)) > -1e-6) or free.states[-1, 3] > 5
+    # a stopped car 70 m ahead on the path: the plan ends behind it, nearly stopped
+    path = planner.path
+    ego = sc.ego[HISTORY_STEPS]
+    from sah_cli.geometry import project_points
+
+    s_ego = float(project_points(path.xy, path.s, ego[None, :2])[0][0])
+    xy = path.point(s_ego + 70.0)
+    yaw = float(path.heading_at(s_ego + 70.0))
+    car = AgentFrame(np.array([99]), np.array([0]), np.array([[4.5, 2.0, 1.5]]),
+                     np.array([[xy[0], xy[1], yaw, 0.0, 0.0]]))
+    blocked = planner.compute_trajectory(_idm_input(sc, agents=car))
+    end = blocked.states[-1]
+    s_end = float(project_points(path.xy, path.s, end[None, :2])[0][0])
+    assert s_end < s_ego + 70.0 - 2.25 - 4.049  # the front bumper stays behind the car's rear
+    assert s_end - s_ego > 20.0  # it drove towards it
+    assert blocked.states[-1, StateIdx.VX] < 3.0
+
+
+# ---------------------------------------------------------------------------- runner
+def _tasks(rows_scenarios, cache, planner, observation="auto"):
+    cfg = {"planner": planner, "observation": {"name": observation}}
+    h = config_hash(cfg)
+    return [Task(scenario_id=sc.id, scenario_type=sc.type, scenario_file=str(cache_file(cache, sc.id)),
+                 split=sc.id.split("/")[0], planner=planner, observation={"name": observation},
+                 controller="two_stage", config_hash=h, max_steps=30) for sc in rows_scenarios]
+
+
+def test_failed_scenario_is_a_row(cache_dir, small_val14, tmp_path):
+    task = _tasks(small_val14[:1], cache_dir, {"name": "idm", "headway_time": -1.0})[0]
+    row = simulate_task(task)
+    assert row["status"] == "failed" and "headway_time" in row["error"]
+    missing = Task(**{**task.__dict__, "scenario_file": str(tmp_path / "nope.mcap"),
+                      "planner": {"name": "idm"}})
+    row = simulate_task(missing)
+    assert row["status"] == "failed" and "nope.mcap" in row["error"]
+
+
+def test_sequential_and_process_workers_agree_and_resume(cache_dir, small_val14, tmp_path):
+    scs = small_val14[:4]
+    tasks = _tasks(scs, cache_dir, {"name": "idm"})
+    seq = run_tasks(tasks, tmp_path / "seq", {"name": "sequential"})
+    par = run_tasks(tasks, tmp_path / "par", {"name": "process", "workers": 2})
+    assert [r["scenario_id"] for r in seq] == [t.scenario_id for t in tasks]
+    assert [r["score"] for r in seq] == [r["score"] for r in par]
+    assert all(r["status"] == "ok" for r in seq)
+    # interrupted run: only the first two finished; the re-run does the other two only
+    out = tmp_path / "resume"
+    run_tasks(tasks[:2], out, {"name": "sequential"})
+    stamps = {t.scenario_id: os.stat(out / "rows" / f"{t.scenario_id.replace('/', '__')}.json").st_mtime_ns
+              for t in tasks[:2]}
+    calls = []
+    again = run_tasks(tasks, out, {"name": "sequential"}, progress=lambda row, d, n: calls.append(row))
+    assert sum(r is not None for r in calls) == 2  # two new rows, two kept
+    assert [r["score"] for r in again] == [r["score"] for r in seq]
+    for sid, st in stamps.items():
+        assert os.stat(out / "rows" / f"{sid.replace('/', '__')}.json").st_mtime_ns == st
+    # another configuration does not reuse the rows
+    assert read_row(out, tasks[0].scenario_id, "other") is None
+
+
+def test_ray_worker_without_ray_is_a_clear_error(cache_dir, small_val14, tmp_path):
+    pytest.importorskip("ray", reason=None) if False else None
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        with pytest.raises(SahError, match="pip install"):
+            run_tasks(_tasks(small_val14[:2], cache_dir, {"name": "idm"}), tmp_path, {"name": "ray"})
+    else:  # pragma: no cover - Ray installed
+        pytest.skip("Ray is installed")
+
+
+def test_summary_counts_failures_as_zero():
+    df = pd.DataFrame([
+        {"scenario_type": "stopping_with_lead", "score": 80.0, "status": "ok"},
+        {"scenario_type": "stopping_with_lead", "score": float("nan"), "status": "failed"},
+        {"scenario_type": "nudge", "score": 50.0, "status": "ok"},
+    ])
+    s = summary_frame(df).set_index("scenario_type")
+    assert s.loc["stopping_with_lead", "score"] == 40.0 and s.loc["stopping_with_lead", "failed"] == 1
+    assert s.loc["overall", "score"] == pytest.approx(130.0 / 3)
+    assert list(s.index) == ["stopping_with_lead", "nudge", "overall"]  # the paper's type order
+
+
+def test_registry_errors(small_val14):
+    with pytest.raises(SahError, match="valid"):
+        build_planner({"name": "nope"}, small_val14[0])
+    with pytest.raises(SahError, match="not implemented yet"):
+        build_planner({"name": "sah_drive"}, small_val14[0])
+    with pytest.raises(SahError, match="unknown option"):
+        build_planner({"name": "idm", "bogus": 1}, small_val14[0])
+
+
+# ---------------------------------------------------------------------------- CLI
+def test_sah_simulate_writes_the_run_folder(cache_dir, small_val14, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["simulate", "--split", "val14", "split.per_type=1", "split.limit=3", "planner=log_replay",
+               "observation=nonreactive", "worker=sequential", f"cache_dir={cache_dir}", "max_steps=40",
+               "--out", str(out)])
+    assert rc == 0
+    for name in ("config.yaml", "simulate.log", "results.csv", "results.parquet", "summary.csv", "summary.md"):
+        assert (out / name).exists(), name
+    df = pd.read_csv(out / "results.csv")
+    assert len(df) == 3 and (df["status"] == "ok").all()
+    need = {"scenario_id", "scenario_type", "split", "planner", "observation", "score", "status", "error",
+            "planner_ms_mean", "planner_ms_median", "planner_ms_max", "planner_calls"}
+    assert need <= set(df.columns) and set(k for k in RESULT_KEYS) - {"score"} <= set(df.columns)
+    assert (df["planner_calls"] == 40).all()
+    pq = pd.read_parquet(out / "results.parquet")
+    assert list(pq["scenario_id"]) == list(df["scenario_id"])
+    assert "overall" in (out / "summary.md").read_text()
+    assert "| overall |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, text", [
+    (["planner=nope"], "unknown planner 'nope'; valid"),
+    (["planner=sah_drive"], "not implemented yet"),
+    (["max_steps=0"], "max_steps"),
+    (["worker=nope"], "unknown worker 'nope'; valid"),
+])
+def test_sah_simulate_bad_input(cache_dir, tmp_path, capsys, args, text):
+    rc = main(["simulate", "--split", "val14", "split.per_type=1", "split.limit=1", f"cache_dir={cache_dir}",
+               *args, "--out", str(tmp_path / "x")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert text in err and err.strip().count("\n") == 0
+
+
+def test_row_files_are_valid_json(cache_dir, small_val14, tmp_path):
+    tasks = _tasks(small_val14[:1], cache_dir, {"name": "idm"})
+    run_tasks(tasks, tmp_path, {"name": "sequential"})
+    data = json.loads(next((tmp_path / "rows").glob("*.json")).read_text())
+    assert data["config_hash"] == tasks[0].config_hash and data["row"]["status"] == "ok"
+    assert isinstance(data["row"]["score"], float) and Path(tasks[0].scenario_file).exists()
