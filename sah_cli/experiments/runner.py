@@ -46,6 +46,7 @@ class Task:
     controller: str
     config_hash: str
     logs_dir: str | None = None
+    viz_dir: str | None = None
     max_steps: int | None = None
     seed: int = 0
 
@@ -102,10 +103,17 @@ def simulate_task(task: Task) -> dict:
         observation = build_observation(obs_name, **obs_params)
         controller = build_controller(task.controller)
         run, info = run_scenario(sc, planner, observation, controller, max_steps=task.max_steps,
-                                 keep_trajectories=task.logs_dir is not None)
+                                 keep_trajectories=task.logs_dir is not None or task.viz_dir is not None)
         metrics = evaluate(sc, run, benchmark=benchmark_for(sc.type))
         if task.logs_dir is not None:
             _write_log(task, sc, run, info, obs_name, metrics)
+        if task.viz_dir is not None:
+            from sah_cli.sim.simlog import render_sim_run
+
+            name = task.scenario_id.replace("/", "__")
+            render_sim_run(sc, (run, info), Path(task.viz_dir) / f"{name}.png",
+                           title=f"{sc.id}  {task.planner.get('name')} / {obs_name}  "
+                                 f"score {100 * metrics['score']:.1f}")
     except SahError as exc:
         return _failed_row(task, str(exc), obs_name, town, time.perf_counter() - t0)
     except Exception as exc:  # a bug in a planner/metric must not stop the other scenarios

@@ -50,6 +50,8 @@ GOAL_LANE = "#2ca02c"
 EGO = "#1456d8"
 EGO_EDGE = "#0a2a6b"
 DRIVEN = "#7b1fa2"
+PLAN = "#00897b"
+PROPOSAL = "#5f8f8a"
 COLLISION = "#e00000"
 OBSTACLE = "#d00000"
 GOAL = "#ffc400"
@@ -482,17 +484,22 @@ def _draw_goal(ax, scenario: Scenario, view, handles: dict) -> None:
     handles["goal"] = Line2D([], [], ls="none", marker="*", ms=12, mfc=GOAL, mec="#1b1b1b")
 
 
-def _draw_run(ax, driven, collisions, handles: dict) -> None:
+def _draw_run(ax, driven, collisions, handles: dict, box_row: int | None = None) -> None:
     if driven is not None and len(driven):
         halo = [Stroke(linewidth=4.6, foreground="white", alpha=0.85), NormalEffect()]
         ax.plot(driven[:, 0], driven[:, 1], color=DRIVEN, lw=2.6, zorder=Z_DRIVEN, solid_capstyle="round",
                 solid_joinstyle="round", path_effects=halo)
         handles["driven (simulated)"] = Line2D([], [], color=DRIVEN, lw=2.6)
         if driven.shape[1] >= 3:
-            c = _ego_center(driven[-1])
+            c = _ego_center(driven[-1 if box_row is None else box_row])
             corners = box_corners(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH)
             ax.add_collection(PolyCollection([corners], facecolors=(*_rgb(DRIVEN), 0.25), edgecolors=DRIVEN,
                                              linewidths=1.6, zorder=Z_DRIVEN + 0.1), autolim=False)
+            if box_row is not None:  # a simulated run: heading tick and legend entry
+                front = c[:2] + 0.5 * EGO_LENGTH * np.array([np.cos(c[2]), np.sin(c[2])])
+                ax.plot([c[0], front[0]], [c[1], front[1]], color=DRIVEN, lw=1.6, zorder=Z_DRIVEN + 0.15,
+                        solid_capstyle="butt")
+                handles["ego (simulated)"] = Patch(facecolor=(*_rgb(DRIVEN), 0.25), edgecolor=DRIVEN, lw=1.4)
     if collisions is not None and len(collisions):
         ax.scatter(collisions[:, 0], collisions[:, 1], s=420, facecolors="none", edgecolors=COLLISION,
                    linewidths=2.6, zorder=Z_MARKERS + 0.5)
@@ -501,11 +508,83 @@ def _draw_run(ax, driven, collisions, handles: dict) -> None:
                                       mew=2.2)
 
 
+def _draw_sim_agents(ax, agents, k: int, view, handles: dict, dt: float = 0.1) -> None:
+    """Simulated agents (an ``AgentHistory``: ids, types, size, states [N, T, 5], valid [N, T]) at
+    step ``k``, with their last 2 s as faint trails."""
+    if len(agents.ids) == 0:
+        return
+    xmin, ymin, xmax, ymax = view.bounds
+    margin = 10.0
+    st = agents.states[:, k]
+    types = agents.types
+    inside = (st[:, 0] > xmin - margin) & (st[:, 0] < xmax + margin) & \
+             (st[:, 1] > ymin - margin) & (st[:, 1] < ymax + margin)
+    valid = agents.valid[:, k] & inside
+    h0 = max(0, k - int(round(HISTORY_S / dt)))
+    segs, seg_cols = [], []
+    for i in np.flatnonzero(valid):
+        if int(types[i]) not in (AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.BICYCLE):
+            continue
+        xy = agents.states[i, h0:k + 1, :2][agents.valid[i, h0:k + 1]]
+        if len(xy) >= 2 and np.ptp(xy, axis=0).max() >= 0.3:
+            segs.append(xy)
+            seg_cols.append(AGENT_COLOURS[AgentType(int(types[i]))])
+    if segs:
+        ax.add_collection(LineCollection(segs, colors=seg_cols, linewidths=1.4, alpha=0.55,
+                                         zorder=Z_FUTURE), autolim=False)
+        handles["agent trail (2 s)"] = Line2D([], [], color=AGENT_COLOURS[AgentType.VEHICLE], lw=1.4, alpha=0.6)
+    if not valid.any():
+        return
+    idx = np.flatnonzero(valid)
+    s = st[idx]
+    corners = box_corners(s[:, 0], s[:, 1], s[:, 2], agents.size[idx, 0], agents.size[idx, 1])
+    cols = [AGENT_COLOURS[AgentType(int(types[i]))] for i in idx]
+    edge = [_darker(c) for c in cols]
+    ax.add_collection(PolyCollection(corners, facecolors=cols, edgecolors=edge, linewidths=0.8,
+                                     zorder=Z_AGENTS), autolim=False)
+    vru = np.isin(types[idx], [AgentType.PEDESTRIAN, AgentType.BICYCLE])
+    if vru.any():
+        ax.scatter(s[vru, 0], s[vru, 1], s=22, c=np.array(cols)[vru], edgecolors=np.array(edge)[vru],
+                   linewidths=0.6, zorder=Z_AGENTS + 0.1)
+    for at, marker in _STATIC_MARKERS.items():
+        sel = types[idx] == at
+        if sel.any():
+            ax.scatter(s[sel, 0], s[sel, 1], s=24, marker=marker, c=AGENT_COLOURS[at],
+                       edgecolors=_darker(AGENT_COLOURS[at], 0.5), linewidths=0.6, zorder=Z_AGENTS + 0.1)
+    moving = np.hypot(s[:, 3], s[:, 4]) > MOVING_SPEED
+    if moving.any():
+        ax.quiver(s[moving, 0], s[moving, 1], s[moving, 3], s[moving, 4], angles="xy", scale_units="xy",
+                  scale=1.0, color=np.array(edge)[moving], width=0.0028, headwidth=4.0, headlength=4.5,
+                  headaxislength=4.0, zorder=Z_AGENTS + 0.2)
+    for t in sorted(set(int(v) for v in types[idx])):
+        at = AgentType(t)
+        handles[AGENT_LABELS[at]] = Patch(facecolor=AGENT_COLOURS[at], edgecolor=_darker(AGENT_COLOURS[at]))
+
+
+def _draw_plan(ax, plan, proposals, handles: dict) -> None:
+    """A planned trajectory ``[K, 2+]`` (dots every second) and proposals ``[P, K', 2+]``."""
+    if proposals is not None and len(proposals):
+        segs = [np.asarray(p)[:, :2] for p in proposals if len(p) >= 2]
+        if segs:
+            ax.add_collection(LineCollection(segs, colors=PROPOSAL, linewidths=0.9, alpha=0.55,
+                                             zorder=Z_DRIVEN - 0.2), autolim=False)
+            handles["proposals"] = Line2D([], [], color=PROPOSAL, lw=0.9, alpha=0.7)
+    if plan is not None and len(plan) >= 2:
+        halo = [Stroke(linewidth=3.6, foreground="white", alpha=0.8), NormalEffect()]
+        ax.plot(plan[:, 0], plan[:, 1], color=PLAN, lw=1.8, zorder=Z_DRIVEN + 0.3, path_effects=halo,
+                solid_capstyle="round")
+        ax.scatter(plan[10::10, 0], plan[10::10, 1], s=12, c=PLAN, edgecolors="white", linewidths=0.6,
+                   zorder=Z_DRIVEN + 0.35)
+        handles["plan at step (1 s marks)"] = Line2D([], [], color=PLAN, lw=1.8, marker="o", ms=3.5,
+                                                     mec="white")
+
+
 _LEGEND_ORDER = (
-    "ego (expert)", "expert path (1 s marks)", "ego history (2 s)", "driven (simulated)", "collision",
+    "ego (expert)", "expert path (1 s marks)", "ego history (2 s)", "ego (simulated)", "driven (simulated)",
+    "plan at step (1 s marks)", "proposals", "collision",
     "goal", "goal lane", "obstacle point",
     "vehicle", "stopped vehicle", "pedestrian", "bicycle", "cone", "barrier", "c-zone sign", "object",
-    "appears later", "agent future", "light green", "light yellow", "light red", "light unknown",
+    "appears later", "agent future", "agent trail (2 s)", "light green", "light yellow", "light red", "light unknown",
     "drivable area", "intersection", "crosswalk", "car park / PUDO", "lane centerline",
 )
 
@@ -531,12 +610,26 @@ def scenario_figure(
     collisions: np.ndarray | None = None,
     title: str | None = None,
     radius: float = 70.0,
+    sim_agents=None,
+    sim_step: int | None = None,
+    plan: np.ndarray | None = None,
+    proposals: np.ndarray | None = None,
+    center: np.ndarray | None = None,
 ) -> Figure:
     """Build the render of :func:`render_scenario` as a matplotlib ``Figure`` (Agg canvas, not saved).
 
     Raises:
         SahError: when ``step`` is outside the log or ``driven`` is not a ``[K, 2+]`` array.
     """
+    if sim_agents is not None and sim_step is None:
+        sim_step = max(0, (scenario.start_index if step is None else int(step)) - scenario.start_index)
+    if sim_step is not None:
+        n_sim = len(driven) if driven is not None else (
+            sim_agents.states.shape[1] if sim_agents is not None else int(sim_step) + 1)
+        if not 0 <= int(sim_step) < n_sim:
+            raise SahError(f"render: sim_step {sim_step} is out of range [0, {n_sim - 1}]")
+        sim_step = int(sim_step)
+    plan = None if plan is None else np.asarray(plan, dtype=np.float64).reshape(-1, np.shape(plan)[-1])
     step, driven, collisions = _check_inputs(scenario, step, driven, collisions)
     if not radius > 0:
         raise SahError(f"render: radius must be positive, got {radius}")
@@ -545,21 +638,25 @@ def scenario_figure(
     FigureCanvasAgg(fig)
     ax = fig.add_axes((0.085, 0.15, 0.89, 0.75))
     ax.set_facecolor(BACKGROUND)
-    centre = _view_center(scenario)
+    centre = _view_center(scenario) if center is None else np.asarray(center, dtype=np.float64)[:2]
     xmin, xmax = centre[0] - radius, centre[0] + radius
     ymin, ymax = centre[1] - radius, centre[1] + radius
     view = shapely.box(xmin, ymin, xmax, ymax)
 
     handles: dict = {}
     _draw_map(ax, scenario, view, step, handles)
-    _draw_agents(ax, scenario, step, view, handles)
+    if sim_agents is not None:
+        _draw_sim_agents(ax, sim_agents, sim_step, view, handles, dt=scenario.dt)
+    else:
+        _draw_agents(ax, scenario, step, view, handles)
     if len(scenario.obstacle_points):
         pts = scenario.obstacle_points
         ax.scatter(pts[:, 0], pts[:, 1], marker="x", s=80, c=OBSTACLE, linewidths=1.8, alpha=0.9,
                    zorder=Z_AGENTS - 0.5)
         handles["obstacle point"] = Line2D([], [], ls="none", marker="x", ms=8, mec=OBSTACLE, mew=2.0)
     _draw_goal(ax, scenario, view, handles)
-    _draw_run(ax, driven, collisions, handles)
+    _draw_plan(ax, plan, proposals, handles)
+    _draw_run(ax, driven, collisions, handles, box_row=sim_step)
     _draw_ego(ax, scenario, step, handles)
 
     ax.set_xlim(xmin, xmax)
@@ -576,6 +673,8 @@ def scenario_figure(
         title = f"{scenario.id}  ·  {scenario.type}  ·  {scenario.town}"
     t_rel = (step - scenario.start_index) * scenario.dt
     n_vis = int(scenario.agents.valid[:, step].sum()) if scenario.agents.num_agents else 0
+    if sim_agents is not None:
+        n_vis = int(sim_agents.valid[:, sim_step].sum()) if len(sim_agents.ids) else 0
     sub = (f"t = {t_rel:+.1f} s (step {step}/{scenario.num_steps - 1})  ·  {n_vis} agents  ·  "
            f"map {scenario.map.name}  ·  behaviour {Behavior(int(scenario.agent_behavior)).name.lower()}")
     lines = _wrap_title(title, 88)
@@ -606,6 +705,11 @@ def render_scenario(
     collisions: np.ndarray | None = None,
     title: str | None = None,
     radius: float = 70.0,
+    sim_agents=None,
+    sim_step: int | None = None,
+    plan: np.ndarray | None = None,
+    proposals: np.ndarray | None = None,
+    center: np.ndarray | None = None,
 ) -> Path:
     """Write a bird's-eye PNG of ``scenario`` at log index ``step`` (default: the start, t = 0).
 
@@ -618,13 +722,19 @@ def render_scenario(
         collisions: optional ``[M, 2]`` collision points, drawn as big red circles.
         title: figure title (default: id, type and town).
         radius: half-width of the square view [m].
+        sim_agents: optional simulated agents (``AgentHistory``), drawn at ``sim_step`` instead
+            of the log's agents; ``sim_step`` (a row of ``driven``, default ``step - 20``) also
+            places the simulated ego box.
+        plan, proposals: optional ``[K, 2+]`` planned poses and ``[P, K', 2+]`` proposals.
+        center: optional ``[2]`` view centre (default: between the ego start and 40 % of its path).
     Returns:
         ``path``.
     Raises:
         SahError: when ``step`` is out of range or an option is malformed.
     """
     fig = scenario_figure(scenario, step=step, driven=driven, collisions=collisions, title=title,
-                          radius=radius)
+                          radius=radius, sim_agents=sim_agents, sim_step=sim_step, plan=plan,
+                          proposals=proposals, center=center)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png", dpi=DPI, facecolor=fig.get_facecolor())
