@@ -33,29 +33,77 @@ def bench_towns() -> dict:
     return out
 
 
-def bench_generation() -> dict:
+def bench_generation(cache: Path) -> dict:
     """Wall time to generate interplan + val14 from scratch (the 2-minute budget), 2 processes."""
     from sah_cli.scenario.splits import ensure_split, split_spec
 
     out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        total = 0.0
-        for name in ("interplan", "val14"):
-            t = time.perf_counter()
-            rows = ensure_split(split_spec(name), Path(tmp), workers=2)
-            dt = time.perf_counter() - t
-            total += dt
-            out[f"generate_{name}_s"] = round(dt, 1)
-            out[f"generate_{name}_scenarios"] = len(rows)
-        out["generate_interplan_plus_val14_s"] = round(total, 1)
-        out["generate_budget_s"] = 120.0
+    total = 0.0
+    for name in ("interplan", "val14"):
+        t = time.perf_counter()
+        rows = ensure_split(split_spec(name), cache, workers=2)
+        dt = time.perf_counter() - t
+        total += dt
+        out[f"generate_{name}_s"] = round(dt, 1)
+        out[f"generate_{name}_scenarios"] = len(rows)
+    out["generate_interplan_plus_val14_s"] = round(total, 1)
+    out["generate_budget_s"] = 120.0
     return out
+
+
+def bench_simulation(cache: Path) -> dict:
+    """Simulation overhead per step without the planner (observation + controller + loop
+    bookkeeping, and the metrics spread over the steps), on the first 3 scenarios of each val14 and
+    interplan type, with the log-replay planner (whose own call is excluded from the overhead)."""
+    from sah_cli.metrics import evaluate
+    from sah_cli.planners.log_replay import LogReplayPlanner
+    from sah_cli.scenario.splits import load_split, split_spec
+    from sah_cli.sim.controllers import build_controller
+    from sah_cli.sim.loop import run_scenario
+    from sah_cli.sim.observations import build_observation
+
+    out = {}
+    for split, obs in (("val14", "nonreactive"), ("val14", "reactive"), ("interplan", "interplan")):
+        per_step, metric_ms = [], []
+        for sc in load_split(split_spec(split), cache, per_type_limit=3, workers=2):
+            run, info = run_scenario(sc, LogReplayPlanner(sc), build_observation(obs), build_controller("two_stage"))
+            t = time.perf_counter()
+            evaluate(sc, run, benchmark="interplan" if sc.early_stop else "nuplan")
+            m = (time.perf_counter() - t) * 1e3
+            metric_ms.append(m)
+            per_step.append(statistics.median(info.overhead_ms) + m / max(info.planner_calls, 1))
+        out[f"sim_overhead_{split}_{obs}_ms_per_step_median"] = round(statistics.median(per_step), 3)
+        out[f"metrics_{split}_{obs}_ms_per_scenario_median"] = round(statistics.median(metric_ms), 1)
+    out["sim_overhead_budget_ms_per_step"] = 2.0
+    return out
+
+
+def bench_simulate_cli(cache: Path) -> dict:
+    """Wall time of `sah simulate --split interplan planner=idm` (scenarios already cached)."""
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, SAH_CACHE_DIR=str(cache))
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "sah_cli.cli.main", "simulate", "--split", "interplan", "planner=idm",
+                        "--out", str(Path(tmp) / "run")], check=True, env=env, capture_output=True)
+        return {"simulate_interplan_idm_wall_s": round(time.perf_counter() - t, 1)}
 
 
 def main() -> None:
     results = {"cpu_count": os.cpu_count()}
     results.update(bench_towns())
-    results.update(bench_generation())
+    with tempfile.TemporaryDirectory() as tmp:
+        results.update(bench_generation(Path(tmp)))
+        results.update(bench_simulation(Path(tmp)))
+        results.update(bench_simulate_cli(Path(tmp)))
+    try:
+        from sah_cli.planners.pdm.bench import bench_pdm
+    except ImportError:
+        results["pdm_closed"] = "not implemented yet"
+    else:
+        results.update(bench_pdm())
     from bench.diffusion_bench import bench_sampling
     from sah_cli.planners.diffusion.sampler import DEFAULT_STEPS
 

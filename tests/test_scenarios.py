@@ -27,8 +27,7 @@ def test_split_definitions():
 def test_bad_split_inputs():
     with pytest.raises(SahError, match="valid splits: interplan"):
         split_spec("val15")
-    with pytest.raises(SahError, match="not implemented yet"):
-        split_spec("test14-hard")
+    assert split_spec("test14-hard").kind == "mined"  # mined from the pool by PDM-Closed
     with pytest.raises(SahError, match="per_type must be >= 1"):
         split_spec("val14", per_type=0)
     with pytest.raises(SahError, match="valid types"):
@@ -164,3 +163,15 @@ def test_expert_solves_every_scenario_of_the_split(name, tmp_path_factory):
         assert expert_problems(sc) == [], sc.id
         count += 1
     assert count == (80 if name == "interplan" else 280)
+
+
+def test_mining_keeps_the_worst_per_type_deterministically():
+    from sah_cli.experiments.mining import select_hardest
+
+    rows = [{"scenario_id": f"p/{t}/{k:03d}", "scenario_type": t, "score": float(s), "status": st}
+            for t, k, s, st in [("a", 0, 50, "ok"), ("a", 1, 10, "ok"), ("a", 2, 10, "ok"), ("a", 3, 90, "failed"),
+                                ("b", 0, 70, "ok"), ("b", 1, 60, "ok")]]
+    keep = [r["scenario_id"] for r in select_hardest(rows, keep=2)]
+    # failed counts as 0 (hardest), ties by id
+    assert keep == ["p/a/003", "p/a/001", "p/b/001", "p/b/000"]
+    assert [r["scenario_id"] for r in select_hardest(list(reversed(rows)), keep=2)] == keep

@@ -55,7 +55,7 @@ def run_simulate(cfg: DictConfig) -> int:
     _validate(cfg)
     check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
     spec = split_spec(cfg.split.name, per_type=cfg.split.per_type)
-    if spec.kind != "benchmark":
+    if spec.kind == "training":
         raise SahError(f"split '{spec.name}' is a training log pool; simulate a benchmark split "
                        "(interplan, val14, test14-random, test14-hard)")
     out = Path(cfg.out)

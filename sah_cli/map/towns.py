@@ -26,8 +26,8 @@ from sah_cli.geometry import (
 from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
 from sah_cli.types import TOWNS, SahError, TurnKind
 
-TOWN_GENERATOR_VERSION = "towns-3"
-SHOULDER = 0.5  # [m] drivable shoulder beyond the outer lane boundaries
+TOWN_GENERATOR_VERSION = "towns-4"
+SHOULDER = 0.7  # [m] paved gutter/shoulder beyond the outer lane boundaries (drivable)
 JUNCTION_MARGIN = 8.0  # [m] junction mouth set back beyond the widest crossing road
 
 

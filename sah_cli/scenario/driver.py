@@ -56,7 +56,7 @@ def sample_driver(rng: np.random.Generator, ego: bool = False) -> DriverParams:
         # the ego drives like the human drivers of nuPlan's logs: around the limit, brisk launches
         speed_factor=float(rng.uniform(0.95, 1.03) if ego else rng.uniform(0.85, 1.03)),
         headway=float(rng.uniform(1.0, 2.0)),
-        a_max=float(rng.uniform(1.5, 2.2) if ego else rng.uniform(1.0, 1.8)),
+        a_max=float(rng.uniform(1.3, 2.0) if ego else rng.uniform(1.0, 1.8)),
         b_comf=float(rng.uniform(1.6, 2.4)),
         s0=float(rng.uniform(1.8, 2.6)),
         politeness=float(rng.uniform(0.1, 0.5)),

@@ -77,7 +77,10 @@ POOLS: dict[str, SplitSpec] = {
     "boston": SplitSpec("boston", _pool_types("boston"), 92, 700_000, town="boston", kind="training"),
 }
 SPLITS.update(POOLS)
-NOT_YET = {"test14-hard": "test14-hard is mined from test14-hard-pool by PDM-Closed, which is not implemented yet"}
+#: test14-hard: per type the 20 scenarios of the pool that PDM-Closed scores worst (mined once and
+#: cached, see sah_cli/experiments/mining.py); its scenarios keep their pool ids.
+MINED = {"test14-hard": SplitSpec("test14-hard", NUPLAN_TYPES, 20, 400_000, kind="mined")}
+NOT_YET: dict[str, str] = {}
 
 
 def split_spec(name: str, per_type: int | None = None, types: tuple[str, ...] | None = None) -> SplitSpec:
@@ -88,9 +91,9 @@ def split_spec(name: str, per_type: int | None = None, types: tuple[str, ...] | 
     """
     if name in NOT_YET:
         raise SahError(f"split '{name}': not implemented yet ({NOT_YET[name]})")
-    if name not in SPLITS:
-        raise SahError(f"unknown split '{name}'; valid splits: {', '.join([*SPLITS, *NOT_YET])}")
-    spec = SPLITS[name]
+    if name not in SPLITS and name not in MINED:
+        raise SahError(f"unknown split '{name}'; valid splits: {', '.join([*SPLITS, *MINED])}")
+    spec = SPLITS.get(name) or MINED[name]
     return SplitSpec(spec.name, tuple(types) if types else spec.types,
                      spec.per_type if per_type is None else int(per_type), spec.seed_base, spec.town, spec.kind)
 
@@ -164,6 +167,11 @@ def ensure_split(spec: SplitSpec, cache_dir: Path | None = None, workers: int | 
     available cores). ``progress(done, total)`` is called as scenarios finish.
     """
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    if spec.kind == "mined":
+        from sah_cli.experiments.mining import ensure_mined
+
+        return ensure_mined(cache, spec.per_type, workers=workers,
+                            progress=(lambda _stage, d, t: progress(d, t)) if progress else None)
     entries = spec.entries()
     rows = _read_index(cache, spec.name)
     todo = [(sid, t, seed) for sid, t, seed in entries if not _valid_cached(cache, sid, rows.get(sid))]
