@@ -63,8 +63,8 @@ def ensure_mined(cache: Path, per_type: int = KEEP_PER_TYPE, workers: int | None
     h = config_hash(key)
     folder = cache / MINED_NAME
     index = folder / "index.json"
-    pool_rows = ensure_split(split_spec(POOL_NAME), cache, workers=workers,
-                             progress=(lambda d, t: progress("generating test14-hard-pool", d, t)) if progress else None)
+    gen_progress = (lambda d, t: progress("generating test14-hard-pool", d, t)) if progress else None
+    pool_rows = ensure_split(split_spec(POOL_NAME), cache, workers=workers, progress=gen_progress)
     by_id = {r["id"]: r for r in pool_rows}
     try:
         data = json.loads(index.read_text())
