@@ -251,3 +251,25 @@ def test_row_files_are_valid_json(cache_dir, small_val14, tmp_path):
     data = json.loads(next((tmp_path / "rows").glob("*.json")).read_text())
     assert data["config_hash"] == tasks[0].config_hash and data["row"]["status"] == "ok"
     assert isinstance(data["row"]["score"], float) and Path(tasks[0].scenario_file).exists()
+
+
+def test_av2_split_runs_real_logs_and_reports_a_broken_folder(tmp_path, capsys):
+    import shutil
+
+    from sah_cli.scenario.splits import default_av2_root
+
+    root = tmp_path / "logs"
+    sample = next(p for p in default_av2_root().iterdir() if p.is_dir())
+    shutil.copytree(sample, root / sample.name)
+    broken = root / "broken-log"
+    shutil.copytree(sample, broken)
+    (broken / "city_SE3_egovehicle.feather").unlink()
+    out = tmp_path / "run"
+    rc = main(["simulate", "--split", "av2", f"split.root={root}", "planner=log_replay", "observation=nonreactive",
+               "worker=sequential", f"cache_dir={tmp_path / 'cache'}", "--out", str(out)])
+    assert rc == 0
+    df = pd.read_csv(out / "results.csv").set_index("scenario_id")
+    assert df.loc[f"av2/{sample.name}", "status"] == "ok" and df.loc[f"av2/{sample.name}", "score"] >= 95
+    bad = df.loc["av2/broken-log"]
+    assert bad["status"] == "failed" and "city_SE3_egovehicle.feather" in bad["error"]
+    assert "\n" not in bad["error"]

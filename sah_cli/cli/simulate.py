@@ -50,14 +50,16 @@ def run_simulate(cfg: DictConfig) -> int:
     from sah_cli.experiments.runner import collect_rows, result_columns, run_tasks
     from sah_cli.planners.registry import check_planner
     from sah_cli.reports.tables import markdown_table, write_results, write_summary
-    from sah_cli.scenario.splits import default_cache_dir, ensure_split, select_rows, split_spec
+    from sah_cli.scenario.splits import REAL, default_cache_dir, ensure_split, real_split_rows, select_rows, split_spec
 
     _validate(cfg)
     check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
-    spec = split_spec(cfg.split.name, per_type=cfg.split.per_type)
-    if spec.kind == "training":
+    real = cfg.split.name in REAL
+    spec = None if real else split_spec(cfg.split.name, per_type=cfg.split.per_type)
+    if spec is not None and spec.kind == "training":
         raise SahError(f"split '{spec.name}' is a training log pool; simulate a benchmark split "
-                       "(interplan, val14, test14-random, test14-hard)")
+                       "(interplan, val14, test14-random, test14-hard, av2)")
+    split_name = cfg.split.name
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
@@ -67,23 +69,37 @@ def run_simulate(cfg: DictConfig) -> int:
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
     log.setLevel(logging.INFO)
-    log.info("split=%s planner=%s observation=%s controller=%s worker=%s", spec.name, cfg.planner.name,
+    log.info("split=%s planner=%s observation=%s controller=%s worker=%s", split_name, cfg.planner.name,
              cfg.observation.name, cfg.controller.name, cfg.worker.name)
 
     err = Console(stderr=True)
     cache = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir()
-    with Progress(TextColumn(f"generating {spec.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=err, transient=True) as bar:
-        gen = bar.add_task("gen", total=len(spec.entries()))
-        rows = ensure_split(spec, cache, progress=lambda d, t: bar.update(gen, completed=d, total=t))
+    load_errors: list[tuple[str, str]] = []
+    if real:
+        rows, load_errors = real_split_rows(split_name, cfg.split.get("root"), cache, cfg.split.get("speed_limit"))
+        for folder, msg in load_errors:
+            log.warning("%s not loaded: %s", folder, msg)
+            err.print(f"[yellow]skipped[/] {folder}: {msg}")
+    else:
+        with Progress(TextColumn(f"generating {spec.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=err, transient=True) as bar:
+            gen = bar.add_task("gen", total=len(spec.entries()))
+            rows = ensure_split(spec, cache, progress=lambda d, t: bar.update(gen, completed=d, total=t))
     rows = select_rows(rows, cfg.split.limit, None)
     tasks = build_tasks(cfg, rows, cache)
     columns = result_columns()
     scores: list[float] = []
+    # a log folder that cannot be read is a failed row of its own (the other logs still run)
+    unread = [{**{c: float("nan") for c in columns}, "scenario_id": f"{split_name}/{Path(folder).name}",
+               "scenario_type": split_name, "split": split_name, "town": "", "planner": cfg.planner.name,
+               "observation": cfg.observation.name, "controller": cfg.controller.name, "status": "failed",
+               "error": msg, "planner_calls": 0, "steps": 0} for folder, msg in load_errors]
+    if not tasks and not unread:
+        raise SahError(f"split {split_name}: no scenarios to simulate")
 
     with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("score {task.fields[score]}"), TimeElapsedColumn(), console=err) as bar:
-        job = bar.add_task(f"{spec.name} {cfg.planner.name}", total=len(tasks), score="-")
+        job = bar.add_task(f"{split_name} {cfg.planner.name}", total=len(tasks), score="-")
 
         def progress(row, done, total):
             if row is not None:
@@ -101,14 +117,14 @@ def run_simulate(cfg: DictConfig) -> int:
         except KeyboardInterrupt:
             done = collect_rows(out, tasks)
             if done:
-                df = write_results(out, done, columns)
-                write_summary(out, df, f"{spec.name} / {cfg.planner.name} (partial: {len(done)} of {len(tasks)})")
+                df = write_results(out, done + unread, columns)
+                write_summary(out, df, f"{split_name} / {cfg.planner.name} (partial: {len(done)} of {len(tasks)})")
             log.warning("interrupted after %d of %d scenarios", len(done), len(tasks))
             err.print(f"interrupted: {len(done)} of {len(tasks)} scenarios kept in {out} (re-run to finish)")
             raise
-    df = write_results(out, results, columns)
-    summ = write_summary(out, df, f"{spec.name} / {cfg.planner.name} / {df['observation'].iloc[0]}"
-                         if len(df) else spec.name)
+    df = write_results(out, results + unread, columns)
+    summ = write_summary(out, df, f"{split_name} / {cfg.planner.name} / {df['observation'].iloc[0]}"
+                         if len(df) else split_name)
     failed = int((df["status"] != "ok").sum())
     log.info("finished: %d scenarios, %d failed, overall %.2f", len(df), failed,
              float(summ["score"].iloc[-1]) if len(summ) else float("nan"))

@@ -104,8 +104,49 @@ def default_cache_dir() -> Path:
 
 
 def cache_file(cache: Path, scenario_id: str) -> Path:
-    split, stype, idx = scenario_id.split("/")
+    parts = scenario_id.split("/")
+    if len(parts) == 2:  # real-data ids: <split>/<log id>
+        return cache / parts[0] / f"{parts[1]}.mcap"
+    split, stype, idx = parts
     return cache / split / f"{stype}__{idx}.mcap"
+
+
+#: Real-data splits: the folder of logs they read (default: the sample shipped with sah).
+REAL = {"av2"}
+
+
+def default_av2_root() -> Path:
+    """The Argoverse 2 sample log shipped in the package (with its NOTICE)."""
+    import sah_cli.data
+
+    return Path(sah_cli.data.__file__).resolve().parent / "argoverse2"
+
+
+def real_split_rows(name: str, root: Path | None, cache: Path,
+                    speed_limit=None) -> tuple[list[dict], list[tuple[str, str]]]:
+    """Load every log folder of a real-data split, store each as a scenario MCAP in the cache.
+
+    Returns (listing rows with the cached file, [(folder, one-line error)] for folders that fail).
+    """
+    if name != "av2":
+        raise SahError(f"unknown real-data split '{name}'")
+    from sah_cli.scenario.av2 import load_av2_split
+
+    root = Path(root) if root else default_av2_root()
+    if not root.is_dir():
+        raise SahError(f"split av2: split.root {root} is not a folder of Argoverse 2 logs")
+    scenarios, errors = load_av2_split(root, default_speed_limit=speed_limit)
+    rows = []
+    for sc in scenarios:
+        path = cache_file(cache, sc.id)
+        try:
+            meta = read_metadata(path) if path.exists() else None
+        except SahError:
+            meta = None  # a damaged cached copy is rewritten
+        if not meta or meta.get("digest") != sc.digest:
+            save_scenario(sc, path, generator_version=GENERATOR_VERSION)
+        rows.append(listing_row(sc))
+    return rows, errors
 
 
 def _generate_one(args: tuple[str, str, int, str, str | None]) -> dict:
