@@ -19,9 +19,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP) ## create .venv and install sah with its dev tools
 
-demo: $(STAMP) ## run the main job on the embedded benchmark (lists and renders the interplan split)
-	$(BIN)/sah scenarios --split interplan --limit 80
-	$(BIN)/sah scenarios --split interplan --render outputs/demo/render --limit 8 --per-type 1
+demo: $(STAMP) ## run the main job on the embedded benchmark (simulates the interplan split, renders one run per type)
+	$(BIN)/sah scenarios --split interplan --render outputs/demo/render --per-type 1
+	$(BIN)/sah simulate --split interplan planner=idm --out outputs/demo/interplan_idm
+	@echo "results: outputs/demo/interplan_idm/summary.md, scenes: outputs/demo/render"
 
 test: $(STAMP) ## run the fast test suite (slow end-to-end tests excluded)
 	$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS)
