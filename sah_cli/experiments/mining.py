@@ -33,7 +33,11 @@ def mining_planner_config() -> dict:
     path = conf_dir() / "planner" / "pdm_closed.yaml"
     if not path.exists():
         raise SahError("test14-hard is mined with PDM-Closed, whose config (conf/planner/pdm_closed.yaml) is missing")
-    return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    scorer = cfg.get("scorer")
+    if isinstance(scorer, str):  # inline the named scorer, so that its values enter the cache key
+        cfg["scorer"] = OmegaConf.to_container(OmegaConf.load(conf_dir() / "scorer" / f"{scorer}.yaml"), resolve=True)
+    return cfg
 
 
 def select_hardest(rows: list[dict], keep: int = KEEP_PER_TYPE) -> list[dict]:

@@ -305,7 +305,9 @@ def _density(rng, town, gap: tuple[float, float], name: str):
     ln = m.lanes[ego_lane]
     behavior = Behavior(int(rng.choice([Behavior.ASSERTIVE, Behavior.MIXED, Behavior.CAUTIOUS])))
     route = route_from(m, target, ROUTE_LEN, rng, via=conn)
-    s_ego = float(rng.uniform(0.25, 0.45) * ln.length)
+    # far from the junction, as interPlan's long approaches (the lane change has room; a planner
+    # that cannot change lanes still makes some progress before the lane ends)
+    s_ego = float(rng.uniform(0.05, 0.25) * ln.length)
     speed = float(ln.speed_limit * rng.uniform(0.5, 0.7))
     ego = ego_spec(m, ego_lane, s_ego, speed, route, rng)
     ego.target_lanes = tuple(follow_route(m, target, route, 0.0)[0])
