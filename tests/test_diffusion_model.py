@@ -186,6 +186,7 @@ def test_sampler_shapes_and_determinism(model16: DiffusionProposalModel) -> None
     assert model16.training  # the sampler restores the caller's mode
 
 
+@pytest.mark.slow  # about 40 s on 2 cores (2 minutes when they are shared); `make test-full`
 def test_tiny_model_overfits_one_batch() -> None:
     torch.manual_seed(0)
     model = DiffusionProposalModel(ModelConfig(feature_dim=8, num_layers=2, ffn_dim=64, dropout=0.0))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import shapely
 import pytest
 
 from sah_cli.geometry import box_corners, boxes_overlap
@@ -288,7 +289,15 @@ def _idm_overlaps(sc: Scenario, name: str) -> list[str]:
         ov = boxes_overlap(c[:, None], c[None])
         np.fill_diagonal(ov, False)
         is_idm = np.isin(fr.ids[veh], list(idm_ids))
+        # nuPlan's IDM agents have no right-of-way logic: two of them crossing inside a junction
+        # may touch (a known limitation, docs/fidelity.md); anywhere else an overlap is a bug
+        centre = fr.states[veh, :2]
+        in_junction = np.zeros(len(centre), bool)
+        for poly in sc.map.intersections.values():
+            in_junction |= shapely.contains_xy(poly, centre[:, 0], centre[:, 1])
         for a, b in np.argwhere(ov & is_idm[:, None]):
+            if in_junction[a] or in_junction[b]:
+                continue
             problems.append(f"{sc.id} t={k * DT:.1f}s: agent {fr.ids[veh][a]} overlaps {fr.ids[veh][b]}")
     return problems
 
