@@ -26,7 +26,6 @@ COMMANDS: dict[str, str] = {
     "scenarios": "list and render the scenarios of a split",
 }
 PENDING = {
-    "train": "the diffusion model issue",
     "ablate": "the SAH-Drive planner",
     "study": "the SAH-Drive planner",
     "profile": "the SAH-Drive planner",
@@ -77,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--out", type=Path, default=None, help="run folder (default outputs/<command>/<time>)")
         if name in ("scenarios", "simulate", "ablate"):
             sp.add_argument("--split", default=None, help="benchmark split (interplan, val14, test14-random, ...)")
+        if name == "train":
+            sp.add_argument("--dry-run", action="store_true", help="print parameters and dataset sizes, then exit")
         if name == "scenarios":
             sp.add_argument("--limit", type=int, default=None, help="list at most N scenarios")
             sp.add_argument("--per-type", type=int, default=None, help="list at most N scenarios per type")
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         _parser().print_help()
         return 0
-    runner: dict[str, Callable] = {"scenarios": _run_scenarios, "simulate": _run_simulate}
+    runner: dict[str, Callable] = {"scenarios": _run_scenarios, "simulate": _run_simulate, "train": _run_train}
     try:
         if args.command not in runner:
             raise SahError(f"sah {args.command}: not implemented yet (comes with {PENDING[args.command]})")
@@ -131,6 +132,18 @@ def _run_simulate(args) -> int:
     overrides.append(f"+out={Path(out).resolve()}")
     cfg = compose("simulate", overrides)
     return run_simulate(cfg)
+
+
+def _run_train(args) -> int:
+    from sah_cli.cli.train import run_train
+
+    overrides = list(args.overrides)
+    if args.out is not None:
+        overrides.append(f"out={args.out.resolve()}")
+    if args.dry_run:
+        overrides.append("dry_run=true")
+    cfg = compose("train", overrides)
+    return run_train(cfg)
 
 
 if __name__ == "__main__":
