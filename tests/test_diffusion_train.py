@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import warnings
 from contextlib import redirect_stdout
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,6 +132,11 @@ def test_history_features_match_between_dataset_and_planner_paths():
         # a longer buffer gives the same features (only the last 21 rows count)
         np.testing.assert_allclose(history_features(log[max(n - 40, 0): n + 1]), planner, atol=1e-12)
     assert history_features(torch.from_numpy(logs[0].ego[:21])).shape == (5, 7)
+    frozen = logs[0].ego[:21].copy()
+    frozen.flags.writeable = False  # the simulator's PlannerInput arrays are read-only
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_allclose(history_features(frozen), history_features(logs[0].ego[:21]))
     short = history_features(logs[0].ego[:3])  # padded by repeating the first row
     assert short.shape == (5, 7) and np.isfinite(short).all()
 
@@ -237,10 +243,21 @@ def _run(*args) -> tuple[int, str]:
     return rc, buf.getvalue()
 
 
+class Interrupt(Exception):
+    pass
+
+
+def _stop_after_first_epoch(metrics):
+    raise Interrupt
+
+
 def test_tiny_training_run_writes_outputs_and_resumes(fake_data, tmp_path, capsys):
+    from omegaconf import OmegaConf
+
     out = tmp_path / "run"
-    rc, stdout = _run(*TINY, "train.epochs=1", "--out", str(out))
-    assert rc == 0, capsys.readouterr().err
+    settings = tr.parse_settings(OmegaConf.to_container(compose("train", [*TINY, "train.epochs=2"]), resolve=True))
+    with pytest.raises(Interrupt):  # a 2-epoch run killed after its first epoch
+        tr.train(settings, out, fake_data, on_epoch=_stop_after_first_epoch)
     for name in ("last.pt", "best.pt", "metrics.json", "train_curve.png"):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
@@ -252,20 +269,24 @@ def test_tiny_training_run_writes_outputs_and_resumes(fake_data, tmp_path, capsy
     ckpt = read_checkpoint(out / "last.pt")
     assert {"model", "optimizer", "history"} <= set(ckpt["train_state"]) and ckpt["dataset"]["name"] == "mini"
     assert set(ckpt["normalization"]) == {"hist_mean", "hist_std", "action_scale"}
-    # resume automatically from last.pt: only epoch 2 runs ...
-    rc, _ = _run(*TINY, "train.epochs=2", "--out", str(out))
-    assert rc == 0
+    # `sah train` with the same --out resumes from last.pt automatically: only epoch 2 runs ...
+    rc, stdout = _run(*TINY, "train.epochs=2", "--out", str(out))
+    assert rc == 0 and stdout.strip().endswith("best.pt")
     assert "resuming" in capsys.readouterr().err
     m2 = json.loads((out / "metrics.json").read_text())
     assert m2["epochs_done"] == 2 and m2["global_steps"] == 4 and [h["epoch"] for h in m2["history"]] == [1, 2]
-    # ... and ends exactly where an uninterrupted 2-epoch run ends (seeded, deterministic)
+    # ... and ends exactly where an uninterrupted run ends (seeded, deterministic)
     rc, _ = _run(*TINY, "train.epochs=2", "--out", str(tmp_path / "straight"))
     a = read_checkpoint(out / "last.pt")["state_dict"]
     b = read_checkpoint(tmp_path / "straight" / "last.pt")["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    # a run folder of another model is not resumed silently
+    # a finished run is not retrained; a run folder of another model is not resumed silently
+    assert _run(*TINY, "train.epochs=2", "--out", str(out))[0] == 0
+    assert json.loads((out / "metrics.json").read_text())["global_steps"] == 4
     rc, _ = _run(*TINY, "model.feature_dim=16", "train.epochs=3", "--out", str(out))
     assert rc == 2 and "holds a run of" in capsys.readouterr().err
+    assert _run(*TINY, "train.epochs=1", "train.resume=false", "--out", str(out))[0] == 0  # start over
+    assert json.loads((out / "metrics.json").read_text())["global_steps"] == 2
 
 
 def test_dry_run_prints_parameters_and_sizes(fake_data, tmp_path):
@@ -348,6 +369,16 @@ def test_checkpoint_errors_say_how_to_train_one(tiny_checkpoint, tmp_path):
     torch.save(payload, tmp_path / "bad.pt")
     _one_line_error(lambda: load_checkpoint(tmp_path / "bad.pt"), "does not fit its model config")
     assert resolve_checkpoint("builtin:d16_mini.pt").name == "d16_mini.pt"
+
+
+def test_shipped_default_checkpoint():
+    path = resolve_checkpoint(compose("train", []).model.checkpoint)
+    assert path.is_file() and path.stat().st_size < 4 * 2**20
+    model, meta = load_checkpoint(path, expect=compose("train", []).model)
+    assert meta.model_name == "d16" and meta.dataset["name"] == "mini"
+    assert meta.metrics["min_ade"] <= 0.7 * meta.metrics["cv_ade"]
+    ratio = meta.metrics["lateral_frac_samples"] / meta.metrics["lateral_frac_data"]
+    assert 1 / 1.5 <= ratio <= 1.5
 
 
 @pytest.mark.parametrize("prediction", ["v", "epsilon"])

@@ -4,7 +4,7 @@ feature_dim: 8
 num_layers: 8
 num_heads: 8
 ffn_dim: 1024
-dropout: 0.1
+dropout: 0.0  # the paper: 0.1; its Bernoulli masks on the 1024-wide FFN cost half of a CPU training step
 T: 100
 schedule: cosine  # cosine | scaled_linear (the reference) | linear
 prediction: v  # what the network regresses: v (default) | epsilon (the paper); the sampler always gets epsilon

@@ -226,7 +226,7 @@ def propose(model: NormalizedDenoiser, meta: CheckpointMeta, ego_history: np.nda
         steps, eta: DDIM settings (default: the checkpoint's).
     Drop non-finite samples with ``sampler.finite_mask``; convert with ``sampler.local_to_global``.
     """
-    hist = ego_history if isinstance(ego_history, torch.Tensor) else torch.from_numpy(np.asarray(ego_history))
+    hist = ego_history if isinstance(ego_history, torch.Tensor) else torch.from_numpy(np.array(ego_history, np.float64))
     feats = history_features(hist.double())
     return sample_proposals(model, meta.schedule, feats.float(), prev2_poses(feats), num_samples,
                             steps=meta.sample_steps if steps is None else int(steps),

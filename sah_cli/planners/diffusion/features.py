@@ -90,13 +90,13 @@ def frame_features(states: TensorOrArray, origin: TensorOrArray | None = None) -
         ``states`` (numpy in -> float64 numpy out).
     """
     is_np = isinstance(states, np.ndarray)
-    s = torch.from_numpy(np.asarray(states, dtype=np.float64)) if is_np else states
+    s = torch.from_numpy(np.array(states, dtype=np.float64)) if is_np else states  # copy: logs are read-only
     cols = list(int(c) for c in STATE_COLUMNS)
     s = s[..., cols]
     if origin is None:
         o = s[..., -1, :3]
     else:
-        o = torch.from_numpy(np.asarray(origin, dtype=np.float64)) if isinstance(origin, np.ndarray) else origin
+        o = torch.from_numpy(np.array(origin, dtype=np.float64)) if isinstance(origin, np.ndarray) else origin
         o = o.to(s)
     c, sn = torch.cos(o[..., 2])[..., None], torch.sin(o[..., 2])[..., None]
     dx, dy = s[..., 0] - o[..., None, 0], s[..., 1] - o[..., None, 1]

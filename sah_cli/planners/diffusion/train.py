@@ -4,11 +4,13 @@ One epoch is one shuffled pass over the training windows (or ``train.steps_per_e
 A batch is augmented (``dataset.augment``), turned into model inputs with the planner's feature
 code (``features.frame_features``), its future turned into standardised Verlet actions
 (``sampler.to_actions`` with the fitted per-channel ``action_scale``), noised at t ~ U{0..T-1}
-with the cosine schedule, and the denoiser regresses the noise (plain MSE, as the reference).
+with the cosine schedule, and the network regresses ``v`` (``model.prediction=v``, default) or the
+noise (``epsilon``, the reference) with a plain MSE; ``features.NormalizedDenoiser`` hands the
+sampler epsilon either way. AdamW, linear warm-up, then constant or cosine-decayed learning rate.
 
 Validation after every epoch, on held-out logs:
 
-* ``val_loss``: the epsilon-MSE on up to ``train.val_loss_windows`` windows (fixed t and noise);
+* ``val_loss``: the training loss on up to ``train.val_loss_windows`` windows (fixed t and noise);
 * on ``train.val_windows`` evenly spread validation windows, ``train.val_samples`` (64) proposals
   each, drawn with the sampler at the model's default DDIM steps and eta, with the same noise
   every epoch: ``min_ade`` / ``min_fde`` (best sample per window, averaged), ``cv_ade``
@@ -306,7 +308,7 @@ def _ema_update(ema: dict[str, torch.Tensor], model: torch.nn.Module, decay: flo
             ema[k].copy_(v)
 
 
-def _plot(history: list[dict], path: Path) -> None:
+def _plot(history: list[dict], path: Path, loss_name: str = "loss") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -317,7 +319,7 @@ def _plot(history: list[dict], path: Path) -> None:
     a.plot(ep, [h["train_loss"] for h in history], "o-", label="train loss")
     a.plot(ep, [h["val_loss"] for h in history], "s-", label="val loss")
     a.set_xlabel("epoch")
-    a.set_ylabel("epsilon MSE")
+    a.set_ylabel(loss_name)
     a.legend()
     a.grid(alpha=0.3)
     b.plot(ep, [h["min_ade"] for h in history], "o-", label="minADE@64")
@@ -391,13 +393,16 @@ def train(s: Settings, out: Path, data: Dataset, console=None,
         ts = payload.get("train_state")
         if ts is None:
             raise SahError(f"{last} has no training state to resume from; use another --out or train.resume=false")
-        if payload["model_config"] != s.plain()["model_config"] or payload["dataset"].get("name") != data.name:
+        sched = payload["schedule"]
+        same = (payload["model_config"] == s.plain()["model_config"] and payload["dataset"].get("name") == data.name
+                and sched.get("prediction") == s.prediction and sched["kind"] == s.schedule_kind)
+        if not same:
             raise SahError(f"{out} holds a run of model={payload.get('model_name')} dataset="
                            f"{payload['dataset'].get('name')}; use another --out or train.resume=false")
         norm = Normalization.from_dict(payload["normalization"])
         inner.load_state_dict(ts["model"])
         opt.load_state_dict(ts["optimizer"])
-        ema = ts.get("ema")
+        ema = ts.get("ema") if s.ema is not None else None
         history = list(ts["history"])
         start_epoch, global_step = int(ts["epochs_done"]), int(ts["global_step"])
         best, best_epoch, prior_wall = float(ts["best_min_ade"]), int(ts["best_epoch"]), float(ts["wall_s"])
@@ -484,13 +489,13 @@ def train(s: Settings, out: Path, data: Dataset, console=None,
                 + (" *" if improved else ""))
             summary = _summary(s, params, data, info, history, best_epoch, prior_wall + time.perf_counter() - t_start)
             _write_json(out / "metrics.json", summary)
-            _plot(history, out / "train_curve.png")
+            _plot(history, out / "train_curve.png", f"{s.prediction}-MSE")
             if on_epoch:
                 on_epoch(metrics)
     summary = _summary(s, params, data, info, history, best_epoch, prior_wall + time.perf_counter() - t_start)
     _write_json(out / "metrics.json", summary)
     if history:
-        _plot(history, out / "train_curve.png")
+        _plot(history, out / "train_curve.png", f"{s.prediction}-MSE")
     return summary
 
 
