@@ -117,7 +117,10 @@ def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
     planner.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
     free = planner.compute_trajectory(_idm_input(sc))
     assert free.states.shape == (17, 11) and free.dt == 0.5
-    assert np.all(np.diff(np.hypot(*np.diff(free.states[:, :2], axis=0).T)) > -1e-6) or free.states[-1, 3] > 5
+    # on a free road it keeps (or reaches) the lane's speed limit and moves along its path
+    limit = float(np.nanmax(planner.path.speed_limit))
+    assert free.states[-1, StateIdx.VX] >= min(limit, sc.ego[HISTORY_STEPS, StateIdx.VX]) - 0.5
+    assert np.hypot(*(free.states[-1, :2] - free.states[0, :2])) > 8.0 * 0.8 * min(limit, 5.0)
     # a stopped car 70 m ahead on the path: the plan ends behind it, nearly stopped
     path = planner.path
     ego = sc.ego[HISTORY_STEPS]
@@ -179,7 +182,6 @@ def test_sequential_and_process_workers_agree_and_resume(cache_dir, small_val14,
 
 
 def test_ray_worker_without_ray_is_a_clear_error(cache_dir, small_val14, tmp_path):
-    pytest.importorskip("ray", reason=None) if False else None
     try:
         import ray  # noqa: F401
     except ImportError:

@@ -209,9 +209,13 @@ class RoadMap:
         idx = self._lane_tree.query(shapely.Point(float(xy[0]), float(xy[1])), predicate="intersects")
         return [int(self.lane_ids[i]) for i in np.sort(idx)]
 
-    def lane_at(self, xy: Array, heading: float | None = None, max_dist: float = 5.0) -> int | None:
-        """The lane containing ``xy`` that best matches ``heading`` (else the nearest within max_dist)."""
+    def lane_at(self, xy: Array, heading: float | None = None, max_dist: float = 5.0,
+                among: set[int] | frozenset[int] | None = None) -> int | None:
+        """The lane containing ``xy`` that best matches ``heading`` (else the nearest within max_dist);
+        ``among`` restricts the candidates (e.g. to the lanes of a route)."""
         cands = self.lanes_containing(xy) or self.lanes_near(xy, max_dist)
+        if among is not None:
+            cands = [lid for lid in cands if lid in among]
         if not cands:
             return None
         best, best_cost = None, np.inf

@@ -65,17 +65,11 @@ def _straightest(road_map: RoadMap, lane_id: int, exclude: set[int]) -> int | No
 
 def route_path(road_map: RoadMap, ego_state: np.ndarray, route: tuple[int, ...], extension: float) -> LanePath:
     """The lane path the ego follows: its lane along the route, then the straightest successors."""
-    xy = ego_state[:2]
-    on_route = [lid for lid in road_map.lanes_containing(xy) if road_map.lanes[lid].roadblock in route]
-    start = None
-    if on_route:
-        start = min(on_route, key=lambda lid: abs(np.remainder(
-            road_map.lanes[lid].headings[int(project_points(road_map.lanes[lid].centerline, road_map.lanes[lid].s,
-                                                             xy[None])[0][0] // 1e9)] - ego_state[2] + np.pi,
-            2 * np.pi) - np.pi))
-        start = road_map.lane_at(xy, float(ego_state[StateIdx.YAW])) if start is None else start
+    xy, yaw = ego_state[:2], float(ego_state[StateIdx.YAW])
+    route_lanes = {lid for rb in route if rb in road_map.roadblocks for lid in road_map.roadblocks[rb].lanes}
+    start = road_map.lane_at(xy, yaw, among=route_lanes)  # the ego's lane on the route, if it is on it
     if start is None:
-        start = road_map.lane_at(xy, float(ego_state[StateIdx.YAW]), max_dist=10.0)
+        start = road_map.lane_at(xy, yaw, max_dist=10.0)
     if start is None:
         raise ValueError("idm planner: the ego is not near any lane")
     if road_map.lanes[start].roadblock in route:
@@ -83,7 +77,6 @@ def route_path(road_map: RoadMap, ego_state: np.ndarray, route: tuple[int, ...],
     else:
         lanes, kind = [start], "exit"
     if kind == "exit":
-        length = sum(road_map.lanes[lid].length for lid in lanes)
         extra, seen = 0.0, set(lanes)
         while extra < extension:
             nxt = _straightest(road_map, lanes[-1], seen)
@@ -92,7 +85,6 @@ def route_path(road_map: RoadMap, ego_state: np.ndarray, route: tuple[int, ...],
             lanes.append(nxt)
             seen.add(nxt)
             extra += road_map.lanes[nxt].length
-        del length
     return build_path(road_map, lanes, kind)
 
 

@@ -471,9 +471,11 @@ def save_scenario(scenario: Scenario, path: Path, generator_version: str = "") -
 
 # ---------------------------------------------------------------------------------------------- reading
 @dataclass
-class _RawLog:
+class RawMcap:
+    """The sah metadata record and the messages ``(log time ns, bytes)`` of chosen topics of one MCAP."""
+
     metadata: dict[str, str] | None
-    messages: dict[str, list[bytes]]
+    messages: dict[str, list[tuple[int, bytes]]]
     encodings: dict[str, str]
 
 
@@ -495,14 +497,17 @@ def _check_magic(f: BinaryIO, path: Path) -> int:
     return size
 
 
-def _read_raw(path: Path, topics: tuple[str, ...]) -> _RawLog:
-    """Read the sah metadata and the messages of ``topics``, turning every failure into SahError."""
+def read_mcap(path: Path, topics: tuple[str, ...], metadata_name: str = METADATA_NAME,
+              kind: str = "scenario file") -> RawMcap:
+    """Read the ``metadata_name`` metadata record and the messages of ``topics`` (only when the
+    record exists), turning every failure into a one-line SahError naming the file. Shared by the
+    scenario files and the simulation logs (``sah_cli.sim.simlog``)."""
     try:
         f = open(path, "rb")
     except FileNotFoundError:
         _fail(path, "no such file")
     except IsADirectoryError:
-        _fail(path, "is a folder, not a scenario file")
+        _fail(path, f"is a folder, not a {kind}")
     except OSError as e:
         _fail(path, f"cannot read ({e.strerror or e})")
     with f:
@@ -513,15 +518,15 @@ def _read_raw(path: Path, topics: tuple[str, ...]) -> _RawLog:
             reader = SeekingReader(f, validate_crcs=True, record_size_limit=size)
             metadata = None
             for record in reader.iter_metadata():
-                if record.name == METADATA_NAME:
+                if record.name == metadata_name:
                     metadata = dict(record.metadata)
                     break
-            messages: dict[str, list[bytes]] = {t: [] for t in topics}
+            messages: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
             encodings: dict[str, str] = {}
             if topics and metadata is not None:
                 for _schema, channel, message in reader.iter_messages(topics=list(topics),
                                                                       log_time_order=False):
-                    messages[channel.topic].append(bytes(message.data))
+                    messages[channel.topic].append((int(message.log_time), bytes(message.data)))
                     encodings[channel.topic] = channel.message_encoding
         except OSError as e:
             if e.errno == errno.EINVAL:  # a seek to a damaged (negative) offset
@@ -529,7 +534,7 @@ def _read_raw(path: Path, topics: tuple[str, ...]) -> _RawLog:
             _fail(path, f"cannot read ({e.strerror or e})")
         except _MCAP_ERRORS as e:
             _fail(path, f"corrupt MCAP file ({_brief(e)})")
-    return _RawLog(metadata, messages, encodings)
+    return RawMcap(metadata, messages, encodings)
 
 
 def _parse_metadata(path: Path, raw: dict[str, str] | None, check_version: bool) -> dict[str, Any]:
@@ -578,11 +583,11 @@ def read_metadata(path: Path, check_version: bool = True) -> dict[str, Any]:
             log, or (with ``check_version``) of another schema version.
     """
     path = Path(path)
-    raw = _read_raw(path, ())
+    raw = read_mcap(path, ())
     return _parse_metadata(path, raw.metadata, check_version)
 
 
-def _single_message(path: Path, raw: _RawLog, topic: str) -> Any:
+def _single_message(path: Path, raw: RawMcap, topic: str) -> Any:
     msgs = raw.messages[topic]
     if not msgs:
         _fail(path, f"not a sah scenario log (no {topic} message)")
@@ -591,7 +596,7 @@ def _single_message(path: Path, raw: _RawLog, topic: str) -> Any:
     if raw.encodings[topic] != "json":
         _fail(path, f"corrupt scenario log ({topic} has encoding {raw.encodings[topic]!r}, expected 'json')")
     try:
-        return json.loads(msgs[0])
+        return json.loads(msgs[0][1])
     except ValueError as e:  # JSONDecodeError and UnicodeDecodeError
         _fail(path, f"corrupt {topic} message ({_brief(e)})")
 
@@ -614,7 +619,7 @@ def load_scenario(path: Path) -> Scenario:
             content cannot be decoded.
     """
     path = Path(path)
-    raw = _read_raw(path, (MAP_TOPIC, SCENARIO_TOPIC))
+    raw = read_mcap(path, (MAP_TOPIC, SCENARIO_TOPIC))
     metadata = _parse_metadata(path, raw.metadata, check_version=True)
     map_doc = _single_message(path, raw, MAP_TOPIC)
     scenario_doc = _single_message(path, raw, SCENARIO_TOPIC)

@@ -46,7 +46,6 @@ the file.
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 import os
@@ -58,11 +57,10 @@ from typing import Any, BinaryIO, NoReturn
 
 import numpy as np
 import shapely
-from mcap.reader import SeekingReader
 from mcap.writer import CompressionType, Writer
 
 from sah_cli.geometry import box_corners, boxes_overlap
-from sah_cli.scenario.io import _DECODE_ERRORS, _MCAP_ERRORS, _brief, _check_magic, _dec_float, _enc_float
+from sah_cli.scenario.io import _DECODE_ERRORS, RawMcap, _brief, _dec_float, _enc_float, read_mcap
 from sah_cli.scenario.scenario import Scenario
 from sah_cli.sim.loop import RunInfo
 from sah_cli.sim.types import PACIFICA, AgentHistory, SimRun, rear_axle_to_center
@@ -755,48 +753,11 @@ class SimLog:
                       ended_early=self.ended_early)
 
 
-@dataclass
-class _Raw:
-    metadata: dict[str, str] | None
-    messages: dict[str, list[tuple[int, bytes]]]
-    encodings: dict[str, str]
+def _read_raw(path: Path) -> RawMcap:
+    return read_mcap(path, _SAH_TOPICS, metadata_name=METADATA_NAME, kind="simulation log")
 
 
-def _read_raw(path: Path) -> _Raw:
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except IsADirectoryError:
-        _fail(path, "is a folder, not a simulation log")
-    except OSError as e:
-        _fail(path, f"cannot read ({e.strerror or e})")
-    with f:
-        try:
-            size = _check_magic(f, path)
-            reader = SeekingReader(f, validate_crcs=True, record_size_limit=size)
-            metadata = None
-            for record in reader.iter_metadata():
-                if record.name == METADATA_NAME:
-                    metadata = dict(record.metadata)
-                    break
-            messages: dict[str, list[tuple[int, bytes]]] = {t: [] for t in _SAH_TOPICS}
-            encodings: dict[str, str] = {}
-            if metadata is not None:
-                for _schema, channel, message in reader.iter_messages(topics=list(_SAH_TOPICS),
-                                                                      log_time_order=False):
-                    messages[channel.topic].append((int(message.log_time), bytes(message.data)))
-                    encodings[channel.topic] = channel.message_encoding
-        except OSError as e:
-            if e.errno == errno.EINVAL:
-                _fail(path, f"corrupt MCAP file (bad offset: {e.strerror or e})")
-            _fail(path, f"cannot read ({e.strerror or e})")
-        except _MCAP_ERRORS as e:
-            _fail(path, f"corrupt MCAP file ({_brief(e)})")
-    return _Raw(metadata, messages, encodings)
-
-
-def _docs(path: Path, raw: _Raw, topic: str) -> list[tuple[int, Any]]:
+def _docs(path: Path, raw: RawMcap, topic: str) -> list[tuple[int, Any]]:
     msgs = raw.messages[topic]
     if msgs and raw.encodings.get(topic) != "json":
         _fail(path, f"corrupt simulation log ({topic} has encoding {raw.encodings.get(topic)!r}, expected 'json')")
