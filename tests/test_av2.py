@@ -11,6 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from sah_cli.scenario.splits import default_av2_root
+
 from sah_cli.map.av2 import (
     AV2_CITY_SPEED_LIMITS,
     find_map_file,
@@ -35,10 +37,9 @@ from sah_cli.scenario.render import render_scenario
 from sah_cli.scenario.scenario import HISTORY_STEPS
 from sah_cli.types import AgentType, Behavior, LaneType, SahError, StateIdx, TurnKind
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse2"
+DATA = default_av2_root()  # the sample shipped in the package (sah_cli/data/argoverse2)
 SAMPLE = DATA / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 
-pytestmark = pytest.mark.skipif(not SAMPLE.is_dir(), reason="Argoverse 2 sample log not available")
 
 
 @pytest.fixture(scope="module")

@@ -356,6 +356,11 @@ def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
                     if sc.light_states[step - 1, col[lane.light_group]] == LightState.RED:
                         problems.append(f"runs a red light at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
                         break
+    if sc.type == "waiting_for_pedestrian_to_cross":
+        # the tagged situation: the ego slows well below its start speed for the crossing pedestrian
+        v = ego[HISTORY_STEPS:, StateIdx.VX]
+        if v.min() >= 0.4 * v[0]:
+            problems.append("does not yield to the pedestrian")
     if sc.early_stop:
         ref = sc.expert_reference
         if len(sc.obstacle_points):
