@@ -99,6 +99,10 @@ def test_idm_formula_free_road_and_close_lead():
     assert idm_step(0.0, 10.0, 1e9, 0.0, cfg) == pytest.approx(1.0)  # accel_max from standstill
     assert idm_step(10.0, 10.0, 1e9, 10.0, cfg) == pytest.approx(0.0, abs=1e-9)  # at the target speed
     assert idm_step(10.0, 10.0, 2.0, 0.0, cfg) == -3.0  # clipped to decel_max
+    # nuPlan's IDMPolicy: the gap is floored at min_gap (1 m), s* is not clamped at zero
+    assert idm_step(2.0, 10.0, 0.2, 2.0, cfg) == idm_step(2.0, 10.0, 1.0, 2.0, cfg)
+    s_star = 1.0 + 5.0 * 1.5 + 5.0 * (5.0 - 30.0) / (2.0 * np.sqrt(3.0))  # -26.6 m: a much faster lead
+    assert idm_step(5.0, 10.0, 40.0, 30.0, cfg) == pytest.approx(1.0 - 0.5**4 - (s_star / 40.0) ** 2)
     with pytest.raises(ValueError):
         IDMPlannerConfig(headway_time=-1.0)
 
@@ -117,10 +121,17 @@ def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
     planner.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
     free = planner.compute_trajectory(_idm_input(sc))
     assert free.states.shape == (17, 11) and free.dt == 0.5
-    # on a free road it keeps (or reaches) the lane's speed limit and moves along its path
-    limit = float(np.nanmax(planner.path.speed_limit))
-    assert free.states[-1, StateIdx.VX] >= min(limit, sc.ego[HISTORY_STEPS, StateIdx.VX]) - 0.5
-    assert np.hypot(*(free.states[-1, :2] - free.states[0, :2])) > 8.0 * 0.8 * min(limit, 5.0)
+    # on a free road it heads for nuPlan's 10 m/s target (whatever the limit) along its path
+    v_start = float(sc.ego[HISTORY_STEPS, StateIdx.VX])
+    assert abs(v_start - 10.0) > 1.0  # the test is only meaningful if the ego starts off 10 m/s
+    assert abs(free.states[-1, StateIdx.VX] - 10.0) < 0.5
+    assert np.hypot(*(free.states[-1, :2] - free.states[0, :2])) > 8.0 * 0.8 * min(v_start, 10.0)
+    # use_speed_limit=true: the starting lane's limit, at least the ego speed (nuPlan's intent)
+    intended = IDMPlanner(IDMPlannerConfig(use_speed_limit=True))
+    intended.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
+    intended.compute_trajectory(_idm_input(sc))
+    limit = float(sc.map.lanes[intended.path.lanes[0]].speed_limit)
+    assert intended.target == pytest.approx(max(limit, v_start)) and intended.target != 10.0
     # a stopped car 70 m ahead on the path: the plan ends behind it, nearly stopped
     path = planner.path
     ego = sc.ego[HISTORY_STEPS]

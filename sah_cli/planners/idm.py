@@ -6,7 +6,15 @@ planner stops there), then on along the straightest successors. At every call it
 nearest object whose box touches the path corridor (ego half width) ahead of the ego - vehicles,
 pedestrians, bicycles, static objects, and red-light connectors on the path - and integrates IDM
 with forward Euler for 16 samples of 0.5 s (8 s). Objects are held at their current position
-(nuPlan's static occupancy map); their speed along the path enters IDM as the lead's speed.
+(nuPlan's static occupancy map); the lead's speed is its speed projected on the ego's heading
+(negative for oncoming traffic, as in nuPlan).
+
+Target speed: nuPlan's ``IDMPlanner._initialize_ego_path`` means to set the IDM target to the
+starting lane's speed limit (at least the ego's speed), but ``IDMPolicy.target_velocity``'s setter
+only asserts and never stores the value, so nuPlan's IDM planner always drives at the configured
+``target_velocity`` (10 m/s). ``use_speed_limit: false`` (the default) reproduces that;
+``use_speed_limit: true`` gives the intended behaviour (fixed at the first call, never lowered for
+curves or slower lanes later on).
 """
 
 from __future__ import annotations
@@ -26,8 +34,8 @@ from sah_cli.types import LightState, StateIdx, TurnKind
 class IDMPlannerConfig:
     """nuPlan's ``idm_planner.yaml`` constants."""
 
-    target_velocity: float = 10.0  # [m/s] used where the map has no speed limit
-    use_speed_limit: bool = True  # drive at the lane's speed limit where there is one
+    target_velocity: float = 10.0  # [m/s] the IDM target speed (nuPlan: always this, see the module doc)
+    use_speed_limit: bool = False  # true: the starting lane's limit (at least the ego speed) instead
     min_gap_to_lead_agent: float = 1.0  # [m]
     headway_time: float = 1.5  # [s]
     accel_max: float = 1.0  # [m/s^2]
@@ -46,11 +54,14 @@ class IDMPlannerConfig:
 
 
 def idm_step(v: float, v0: float, gap: float, v_lead: float, cfg: IDMPlannerConfig) -> float:
-    """IDM acceleration [m/s^2] (clipped to [-decel_max, accel_max])."""
+    """IDM acceleration [m/s^2] as nuPlan's ``IDMPolicy.idm_model`` computes it, clipped to
+    ``[-decel_max, accel_max]``: the desired gap s* is not clamped at zero (a much faster lead can
+    make it negative, which still brakes since s* enters squared) and the gap is floored at
+    ``min_gap_to_lead_agent``."""
     v0 = max(v0, 0.1)
-    s_star = cfg.min_gap_to_lead_agent + max(0.0, v * cfg.headway_time
-                                             + v * (v - v_lead) / (2.0 * np.sqrt(cfg.accel_max * cfg.decel_max)))
-    gap = max(gap, 1e-3)
+    s_star = (cfg.min_gap_to_lead_agent + v * cfg.headway_time
+              + v * (v - v_lead) / (2.0 * np.sqrt(cfg.accel_max * cfg.decel_max)))
+    gap = max(gap, cfg.min_gap_to_lead_agent)
     a = cfg.accel_max * (1.0 - (max(v, 0.0) / v0) ** cfg.exponent - (s_star / gap) ** 2)
     return float(np.clip(a, -cfg.decel_max, cfg.accel_max))
 
@@ -97,6 +108,7 @@ class IDMPlanner:
         self.cfg = config or IDMPlannerConfig()
         self.path: LanePath | None = None
         self.route: tuple[int, ...] = ()
+        self.target: float = self.cfg.target_velocity
 
     def initialize(self, init: PlannerInitialization) -> None:
         self.path = None
@@ -125,11 +137,12 @@ class IDMPlanner:
                 on_path = (s_c.max(1) > 0.0) & (s_c.min(1) < path.length - 1e-3)
                 keep = inside & on_path
                 idx = np.flatnonzero(near)[keep]
-                heading = path.heading_at(s_c[keep].min(1))
-                v_along = st[idx, 3] * np.cos(heading) + st[idx, 4] * np.sin(heading)
+                # nuPlan: the object's speed projected on the ego's heading, not clamped
+                ego_yaw = float(inp.ego_state[StateIdx.YAW])
+                v_along = st[idx, 3] * np.cos(ego_yaw) + st[idx, 4] * np.sin(ego_yaw)
                 out_s += list(s_c[keep].min(1))
                 out_e += list(s_c[keep].max(1))
-                out_v += list(np.maximum(v_along, 0.0))
+                out_v += list(v_along)
         # red lights: stop before a red connector on the path
         for lid in path.lanes:
             lane = self.map.lanes[lid]
@@ -147,23 +160,24 @@ class IDMPlanner:
         return (np.asarray(out_s, dtype=np.float64), np.asarray(out_e, dtype=np.float64),
                 np.asarray(out_v, dtype=np.float64))
 
-    def _target(self, s: float) -> float:
+    def _initial_target(self, v_ego: float) -> float:
+        """The IDM target speed [m/s] (see the module docstring)."""
         cfg = self.cfg
-        if cfg.use_speed_limit:
-            k = int(np.clip(np.searchsorted(self.path.s, s), 0, len(self.path.s) - 1))
-            limit = self.path.speed_limit[k]
-            if np.isfinite(limit) and limit > 0:
-                return float(limit)
-        return cfg.target_velocity
+        if not cfg.use_speed_limit:
+            return cfg.target_velocity  # nuPlan as it runs
+        lane_limit = self.map.lanes[self.path.lanes[0]].speed_limit
+        limit = float(lane_limit) if np.isfinite(lane_limit) and lane_limit > 0 else cfg.target_velocity
+        return max(limit, v_ego)  # nuPlan as it means to
 
     def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
         cfg = self.cfg
         ego = inp.ego_state
+        v = float(max(ego[StateIdx.VX], 0.0))
         if self.path is None:
             self.path = route_path(inp.map, ego, self.route, cfg.path_extension)
+            self.target = self._initial_target(v)
         path = self.path
         s = float(project_points(path.xy, path.s, ego[None, :2])[0][0])
-        v = float(max(ego[StateIdx.VX], 0.0))
         obs_s, obs_e, obs_v = self._obstacles(inp, s)
         front = PACIFICA.front_length
         out = [(s, v)]
@@ -175,7 +189,7 @@ class IDMPlanner:
                 gap, v_lead = float(obs_s[j] - (s + front)), float(obs_v[j])
             else:
                 gap, v_lead = path.length - (s + front) + 1e3, 0.0
-            a = idm_step(v, self._target(s), gap, v_lead, cfg)
+            a = idm_step(v, self.target, gap, v_lead, cfg)
             dt = cfg.sample_interval
             s = min(s + max(v * dt, 0.0), path.length)
             v = max(v + a * dt, 0.0)
