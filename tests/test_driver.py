@@ -88,3 +88,67 @@ def test_mandatory_lane_change_is_smooth():
     lateral_speed = np.abs(np.diff(y)) / 0.1
     assert lateral_speed.max() < 2.0, "a 3-5 s manoeuvre, not a jump"
     assert 1 in log.ego_lanes and 2 in log.ego_lanes
+
+
+def junction(oncoming: bool = True) -> RoadMap:
+    """An eastbound approach (lane 1) with a permissive left turn (connector 50) north into lane 3,
+    and the westbound oncoming road (lane 2, straight connector 60, lane 4); one shared green."""
+    w = 3.5
+    xs = np.arange(0.0, 100.25, 0.5)
+    c1 = np.column_stack([xs, np.full_like(xs, -1.75)])
+    a = np.linspace(-np.pi / 2, 0.0, 60)
+    c50 = np.column_stack([100.0 + 13.75 * np.cos(a), 12.0 + 13.75 * np.sin(a)])
+    ys = np.arange(12.0, 200.25, 0.5)
+    c3 = np.column_stack([np.full_like(ys, 113.75), ys])
+    xw = np.arange(300.0, 119.75, -0.5)
+    c2 = np.column_stack([xw, np.full_like(xw, 1.75)])
+    xc = np.arange(120.0, 94.75, -0.5)
+    c60 = np.column_stack([xc, np.full_like(xc, 1.75)])
+    xo = np.arange(95.0, -0.25, -0.5)
+    c4 = np.column_stack([xo, np.full_like(xo, 1.75)])
+
+    def lane(lid, c, rb, **kw):
+        from sah_cli.geometry import offset_polyline
+        return Lane(id=lid, centerline=c, left_boundary=offset_polyline(c, w / 2),
+                    right_boundary=offset_polyline(c, -w / 2), width=w, speed_limit=12.0, roadblock=rb, **kw)
+
+    lanes = {1: lane(1, c1, 101, successors=(50,)),
+             50: lane(50, c50, 150, predecessors=(1,), successors=(3,), is_connector=True, turn=TurnKind.LEFT,
+                      light_group=7, intersection=1),
+             3: lane(3, c3, 103, predecessors=(50,)),
+             2: lane(2, c2, 102, successors=(60,)),
+             60: lane(60, c60, 160, predecessors=(2,), successors=(4,), is_connector=True,
+                      turn=TurnKind.STRAIGHT, light_group=8, intersection=1),
+             4: lane(4, c4, 104, predecessors=(60,))}
+    rbs = {101: Roadblock(101, (1,)), 150: Roadblock(150, (50,), is_connector=True, intersection=1),
+           103: Roadblock(103, (3,)), 102: Roadblock(102, (2,)),
+           160: Roadblock(160, (60,), is_connector=True, intersection=1), 104: Roadblock(104, (4,))}
+    programs = {1: LightProgram(1, ((7, 8),), (200.0,))}
+    return RoadMap("junction", lanes, rbs, light_programs=programs)
+
+
+def test_permissive_left_turn_gives_way_to_oncoming_traffic():
+    m = junction()
+    t = np.arange(150) * 0.1
+    lights = m.light_states(t)
+    assert (lights == LightState.GREEN).all()  # both approaches share the green
+    me = ego(route=[101, 150, 103], lane=1, s=100.0 - 4.049 - 1.0, speed=0.0)
+    alone = simulate(m, [me], [], [], 150, lights, np.random.default_rng(0))
+    car = VehicleSpec(route=[102, 160, 104], lane=2, s=180.0 - 40.0, speed=12.0,
+                      params=DriverParams(speed_factor=1.0), lane_changes=False)
+    log = simulate(m, [me, car], [], [], 150, lights, np.random.default_rng(0))
+
+    def entry_step(lg) -> int:
+        on = np.asarray(lg.ego_lane_per_step) == 50
+        assert on.any(), "the ego turns"
+        return int(np.argmax(on))
+
+    e_alone, e_wait = entry_step(alone), entry_step(log)
+    onc = log.vehicles[0]
+    passed = int(np.argmax(onc[:, StateIdx.X] < 100.0))  # the oncoming car is through the conflict
+    assert e_alone < 40  # with nobody coming it pulls away at once (3 s from standstill to the connector)
+    assert e_alone < passed < e_wait < passed + 50  # it waited for the oncoming car, then went
+    e = log.ego
+    e_box = box_corners(e[:, 0] + 1.461 * np.cos(e[:, 2]), e[:, 1] + 1.461 * np.sin(e[:, 2]), e[:, 2], 5.176, 2.297)
+    o_box = box_corners(onc[:, 0], onc[:, 1], onc[:, 2], 4.8, 2.0)
+    assert not boxes_overlap(e_box, o_box).any()

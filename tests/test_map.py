@@ -47,9 +47,17 @@ def test_junctions_have_lights_and_turns(town):
     states = prog.states(t)
     for st in states.values():
         assert (st == LightState.GREEN).any() and (st == LightState.RED).any() and (st == LightState.YELLOW).any()
-    # split phasing: never two groups of one junction green at once
+    # opposing approaches share a phase: at most two groups of a junction green at once, and
+    # then they arrive from opposite directions
     greens = np.stack([st == LightState.GREEN for st in states.values()])
-    assert greens.sum(0).max() == 1
+    assert greens.sum(0).max() <= 2
+    heading = {ln.light_group: float(ln.headings[0]) for ln in m.lanes.values()
+               if ln.is_connector and ln.light_group is not None}
+    shared = [ph for p in m.light_programs.values() for ph in p.phases if len(ph) == 2]
+    assert shared, "some junction has opposing approaches"
+    for a, b in shared:
+        assert abs(wrap_angle(heading[a] - heading[b] - np.pi)) < np.radians(35)
+    assert all(len(ph) <= 2 for p in m.light_programs.values() for ph in p.phases)
 
 
 def test_driving_side(town):

@@ -61,7 +61,7 @@ METRICS = {"score": 0.875, "no_ego_at_fault_collisions": 1.0, "ttc": float("nan"
 
 @pytest.fixture(scope="module")
 def sim(small_val14):
-    sc = small_val14[0]
+    sc = next(s for s in small_val14 if s.type == "high_magnitude_speed")  # moving from the start
     run, info = _simulate(sc, _Annotated(LogReplayPlanner(sc)))
     return sc, run, info
 
@@ -407,7 +407,7 @@ def test_render_sim_run(sim, log_path, tmp_path, small_val14):
 
 def test_render_centres_on_the_first_at_fault_collision(sim, tmp_path, monkeypatch):
     sc, run, _ = sim
-    # put a parked car 8 m ahead of the ego's position at step 20, on its path
+    # put a parked car just ahead of the ego's position at step 20, on its path
     k, ego = 20, run.ego
     yaw = ego[k, 2]
     ahead = ego[k, :2] + (PACIFICA.front_length + 1.0) * np.array([np.cos(yaw), np.sin(yaw)])

@@ -3,8 +3,9 @@
 A town is a jittered grid of junction nodes joined by two-way roads. Every street (grid row or
 column) has a lane count and speed limit of its own; roads may bend (Pittsburgh) and some grid
 links are missing, which makes T-junctions. Junctions where three or more roads meet are
-signalised with split phasing (one approach green at a time); two-road nodes are unsignalised
-bends. Singapore drives on the left. Las Vegas has pick-up/drop-off bays beside the nearside lane.
+signalised; opposing approaches share a phase (their offside turns are permissive: they give way
+to the oncoming traffic, as at most junctions of nuPlan's cities), an approach with no opposite
+has a phase of its own. Two-road nodes are unsignalised bends. Singapore drives on the left. Las Vegas has pick-up/drop-off bays beside the nearside lane.
 Several roads carry a mid-block crosswalk.
 """
 
@@ -26,7 +27,7 @@ from sah_cli.geometry import (
 from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
 from sah_cli.types import TOWNS, SahError, TurnKind
 
-TOWN_GENERATOR_VERSION = "towns-4"
+TOWN_GENERATOR_VERSION = "towns-5"
 SHOULDER = 0.7  # [m] paved gutter/shoulder beyond the outer lane boundaries (drivable)
 JUNCTION_MARGIN = 8.0  # [m] junction mouth set back beyond the widest crossing road
 
@@ -241,7 +242,7 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
         poly = MultiPoint(np.array(mouth_pts)).convex_hull
         intersections[junction_id] = poly
         signalised = len(node_ends) >= 3
-        groups = []
+        groups, group_heading = [], {}
         has_straight, turn_count = {}, {}
         for e_in in node_ends:
             h_end = e_in["heading_out"] + np.pi  # arriving heading
@@ -257,6 +258,8 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
             in_rb, in_ids = e_in["arriving"]
             h_in = float(np.arctan2(*(np.array(bld.lanes[in_ids[0]]["centerline"][-1]) -
                                       np.array(bld.lanes[in_ids[0]]["centerline"][-3]))[::-1]))
+            if group is not None:
+                group_heading[group] = h_in
             for e_out in node_ends:
                 if e_out is e_in:
                     continue
@@ -318,8 +321,9 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
                 crosswalks.append(Polygon([c0 - lat * half, c0 + lat * half, c0 + lat * half + fwd * 3.5,
                                            c0 - lat * half + fwd * 3.5]))
         if signalised:
-            greens = tuple(float(rng.uniform(10.0, 16.0)) for _ in groups)
-            prog = LightProgram(junction=junction_id, phases=tuple((g,) for g in groups), green_s=greens)
+            phases = _opposing_phases(groups, group_heading)
+            greens = tuple(float(rng.uniform(14.0, 22.0)) for _ in phases)
+            prog = LightProgram(junction=junction_id, phases=phases, green_s=greens)
             programs[junction_id] = LightProgram(junction_id, prog.phases, greens,
                                                  offset_s=float(rng.uniform(0, prog.cycle_s)))
 
@@ -338,6 +342,20 @@ def build_town(town: str, seed: int = 0) -> RoadMap:
     return RoadMap(name=f"{town}/{seed}", lanes=lanes, roadblocks=bld.roadblocks, intersections=intersections,
                    crosswalks=tuple(crosswalks), carparks=tuple(carparks), light_programs=programs,
                    left_hand=style.left_hand, extra_drivable=shoulders)
+
+
+def _opposing_phases(groups: list[int], heading: dict[int, float]) -> tuple[tuple[int, ...], ...]:
+    """Signal phases: approaches arriving from opposite directions (within 35 degrees) share one."""
+    phases, used = [], set()
+    for g in groups:
+        if g in used:
+            continue
+        partner = next((o for o in groups if o != g and o not in used
+                        and abs(float(wrap_angle(heading[o] - heading[g] - np.pi))) < np.radians(35)), None)
+        phase = (g,) if partner is None else (g, partner)
+        used.update(phase)
+        phases.append(phase)
+    return tuple(phases)
 
 
 def _strip(ref: Array, s0: float, s1: float, lat0: float, lat1: float) -> Polygon:

@@ -2,8 +2,9 @@
 
 Every vehicle (the ego included) follows a :class:`LanePath` with IDM longitudinal control
 (per-driver parameters), a curvature speed envelope (lateral acceleration below
-``lat_acc_max``), red lights with a yellow dilemma-zone rule, "don't block the box", yielding to
-pedestrians and stopped obstacles, MOBIL lane changes (mandatory ones for the route, optional
+``lat_acc_max``), red lights with a yellow dilemma-zone rule, "don't block the box", permissive
+offside turns that give way to oncoming traffic (gap acceptance), yielding to pedestrians and
+stopped obstacles, MOBIL lane changes (mandatory ones for the route, optional
 ones for speed) executed as smooth 3-5 s lateral transitions, and, for the ego, bypasses of
 stopped obstacles (a nudge inside the lane, or a pass through the neighbour or oncoming lane
 once a predictive check finds the gap clear). The reference it produces is tracked by a
@@ -24,7 +25,7 @@ import shapely
 from sah_cli.geometry import Array, box_corners, boxes_overlap, project_points, smoothstep5, wrap_angle
 from sah_cli.map.model import RoadMap
 from sah_cli.scenario.paths import LanePath, build_path, follow_route
-from sah_cli.types import EGO_STATE_DIM, Behavior, LightState, StateIdx
+from sah_cli.types import EGO_STATE_DIM, Behavior, LightState, StateIdx, TurnKind
 
 DT = 0.1
 REAR_FRAC = 0.218  # rear bumper -> rear axle, as a fraction of the length (Pacifica 1.127 / 5.176)
@@ -32,6 +33,8 @@ CENTER_FRAC = 0.282  # rear axle -> box centre, as a fraction of the length (Pac
 EGO_DECEL_MAX = 4.0  # [m/s^2] (comfort bound: 4.05)
 BLOCKING_LATERAL = 1.45  # [m] an object nearer than this to a lane centreline blocks the lane
 PACIFICA = dict(length=5.176, width=2.297, height=1.777, wheelbase=3.089)
+GIVE_WAY_GAP = 4.5  # [s] a permissive offside turn waits while oncoming traffic is nearer in time
+GIVE_WAY_COMMIT = 3.0  # [m] an offside turn that starts within this of the junction goes through
 
 
 @dataclass(frozen=True)
@@ -222,6 +225,7 @@ class ExpertWorld:
         self.group_col = {g: k for k, g in enumerate(road_map.light_groups)}
         self.lane_index = {lid: k for k, lid in enumerate(sorted(road_map.lanes))}
         self.conflicts = self._connector_conflicts()
+        self.give_way = self._give_way_table()
         self.vehs: list[_Veh] = []
         self._env_cache: dict = {}
         self._path_cache: dict = {}
@@ -263,6 +267,55 @@ class ExpertWorld:
                 continue
             out[ca.id].add(cb.id)
         return out
+
+    def _give_way_table(self) -> dict[int, tuple[frozenset, frozenset]]:
+        """Offside-turn connector -> (the connectors it gives way to, their approach lanes).
+
+        An offside turn (left, or right where traffic drives on the left) on a signalised junction
+        gives way to the straight and nearside-turn traffic of the other approaches whose paths it
+        crosses or merges with; the signal plan makes these the oncoming ones."""
+        offside = TurnKind.RIGHT if self.map.left_hand else TurnKind.LEFT
+        out = {}
+        for cid, others in self.conflicts.items():
+            conn = self.map.lanes[cid]
+            if conn.turn != offside or conn.light_group is None:
+                continue
+            prio = frozenset(o for o in others if self.map.lanes[o].turn != offside
+                             and not set(self.map.lanes[o].predecessors) & set(conn.predecessors))
+            if prio:
+                approach = frozenset(p for o in prio for p in self.map.lanes[o].predecessors)
+                out[cid] = (prio, approach)
+        return out
+
+    def _oncoming_near(self, i: int, conn: int, step: int) -> bool:
+        """Whether oncoming priority traffic is in, or about to reach, the paths ``conn`` crosses."""
+        prio, approach = self.give_way[conn]
+        for j, vj in enumerate(self.vehs):
+            if j == i or not vj.valid:
+                continue
+            lane = vj.path.lane_at(vj.s)
+            if lane in prio:
+                return True  # crossing the junction on a priority path right now
+            if lane not in approach:
+                continue
+            k = vj.path.lanes.index(lane)
+            nxt = vj.path.lanes[k + 1] if k + 1 < len(vj.path.lanes) else None
+            if nxt not in prio:
+                continue
+            group = self.map.lanes[nxt].light_group
+            state = self.lights[step, self.group_col[group]] if group is not None else LightState.GREEN
+            if state == LightState.RED and nxt not in vj.committed:
+                continue  # it will stop at its line
+            dist = vj.path.lane_start[nxt] - (vj.s + vj.front)
+            if dist > 90.0:
+                continue
+            if vj.v < 1.0:
+                if state == LightState.GREEN and dist < 8.0:
+                    return True  # queued at the line on green: it goes first
+                continue
+            if dist / vj.v < GIVE_WAY_GAP:
+                return True
+        return False
 
     def _envelope(self, veh: _Veh) -> Array:
         """Speed envelope [M] along the path: limit x factor, curvature, braking ahead (cached)."""
@@ -458,6 +511,12 @@ class ExpertWorld:
             # conflicting traffic inside the junction, or no room behind the junction exit
             if dist < 15.0 and self._box_blocked(i, veh, lid):
                 return start - 0.5
+            # a permissive offside turn gives way to oncoming traffic, then commits
+            if lid in self.give_way and lid not in veh.committed and dist < 15.0:
+                if self._oncoming_near(i, lid, step):
+                    return start - 0.5
+                if dist < GIVE_WAY_COMMIT:
+                    veh.committed.add(lid)
         return None
 
     def _box_blocked(self, i: int, veh: _Veh, conn: int) -> bool:

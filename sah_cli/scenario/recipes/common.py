@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+import shapely
 
 from sah_cli.geometry import Array, box_corners, boxes_overlap, project_points
 from sah_cli.map.model import LightProgram, RoadMap
@@ -96,6 +97,81 @@ def green_at(programs: dict[int, LightProgram], junction: int, group: int, t_gre
     offset = (start - t_green) % prog.cycle_s
     out = dict(programs)
     out[junction] = dataclasses.replace(prog, offset_s=float(offset))
+    return out
+
+
+#: Background pedestrians at signalised crosswalks (regular scenarios): the chance that one starts
+#: across a crosswalk when its arm's traffic turns red (the parallel traffic's green; a second one
+#: with half that chance), the walking speeds [m/s], and the reach from the ego's start [m] within
+#: which crosswalks get walkers.
+CROSSING_CHANCE = 0.8
+CROSSING_SPEED = (1.0, 1.5)
+CROSSING_RADIUS = 160.0
+
+
+_CROSSWALK_GROUPS: dict[str, dict[int, int]] = {}
+
+
+def crosswalk_groups(road_map: RoadMap) -> dict[int, int]:
+    """Crosswalk index -> the light group of the approach it lies across (signalised junctions)."""
+    if road_map.name not in _CROSSWALK_GROUPS:
+        conns = [ln for ln in road_map.lanes.values() if ln.is_connector and ln.light_group is not None]
+        starts = shapely.points(np.array([ln.centerline[0] for ln in conns]).reshape(-1, 2))
+        out = {}
+        for k, cw in enumerate(road_map.crosswalks):
+            near = np.flatnonzero(shapely.distance(cw, starts) < 1.5) if conns else []
+            if len(near):
+                out[k] = int(conns[int(near[0])].light_group)
+        _CROSSWALK_GROUPS[road_map.name] = out
+    return _CROSSWALK_GROUPS[road_map.name]
+
+
+def junction_pedestrians(plan: Plan, rng: np.random.Generator, radius: float = CROSSING_RADIUS,
+                         chance: float = CROSSING_CHANCE) -> list[PedestrianSpec]:
+    """Pedestrians crossing signalised crosswalks near the ego while their arm's traffic is red.
+
+    With the two-phase plans that is the green of the traffic running alongside the crosswalk:
+    only vehicles turning into the arm cross their path, and those give way. A crossing that began
+    before the log starts is placed part-way across."""
+    m = plan.map
+    programs = plan.light_programs if plan.light_programs is not None else m.light_programs
+    ego = plan.vehicles[0]
+    ex, ey, _ = lane_point(m, ego.lane, ego.s)
+    t0 = -HISTORY_STEPS * DT  # log start on the programs' clock
+    t_end = plan.duration_s
+    t = np.arange(t0 - 15.0, t_end, 0.1)
+    out = []
+    for k, group in sorted(crosswalk_groups(m).items()):
+        cw = m.crosswalks[k]
+        c = np.array(cw.centroid.coords[0])
+        if np.hypot(c[0] - ex, c[1] - ey) > radius:
+            continue
+        prog = next((p for p in programs.values() if any(group in ph for ph in p.phases)), None)
+        if prog is None:
+            continue
+        red = prog.states(t)[group] == LightState.RED
+        onsets = t[1:][red[1:] & ~red[:-1]]
+        rect = np.array(cw.minimum_rotated_rectangle.exterior.coords)[:4]
+        e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
+        axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
+        half = float(np.linalg.norm(axis)) / 2 + 1.0
+        axis = axis / np.linalg.norm(axis)
+        # each red onset: a first walker with probability ``chance``, a second with chance / 2
+        walkers = [float(onset) for onset in onsets for p in (chance, chance / 2) if rng.random() < p]
+        for onset in walkers:
+            sgn = 1.0 if rng.random() < 0.5 else -1.0
+            speed = float(rng.uniform(*CROSSING_SPEED))
+            t_start = float(onset + prog.all_red_s + rng.uniform(0.0, 4.0))
+            if t_start >= t_end - 1.0:
+                continue
+            start, end = c - sgn * axis * half, c + sgn * axis * half
+            if t_start < t0:  # already walking when the log starts
+                walked = (t0 - t_start) * speed
+                if walked >= 2 * half - 1.0:
+                    continue
+                start = start + sgn * axis * walked
+                t_start = t0
+            out.append(PedestrianSpec(start=start, end=end, speed=speed, start_time=t_start - t0))
     return out
 
 
@@ -324,7 +400,8 @@ def ego_route_for(road_map: RoadMap, plan: Plan) -> list[int]:
 
 # ---------------------------------------------------------------------------- checks
 def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
-    """What is wrong with the expert log: collisions, leaving the drivable area, red lights, goal."""
+    """What is wrong with the expert log: collisions (the ego with anything, a vehicle with a
+    pedestrian), leaving the drivable area, red lights, the tagged situation, the goal."""
     problems = []
     ego = sc.ego
     T = sc.num_steps
@@ -339,6 +416,16 @@ def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
             k, step = np.argwhere(hit)[0]
             problems.append(f"collides with agent {int(ag.ids[k])} ({AgentType(int(ag.types[k])).name.lower()}) "
                             f"at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
+    if ag.num_agents:
+        # no vehicle of the log runs into a pedestrian
+        ped = ag.types == AgentType.PEDESTRIAN
+        veh = ag.types == AgentType.VEHICLE
+        if ped.any() and veh.any():
+            hit = boxes_overlap(a_box[ped][:, None], a_box[veh][None]) & ag.valid[ped][:, None] & ag.valid[veh][None]
+            if hit.any():
+                p, v, step = np.argwhere(hit)[0]
+                problems.append(f"vehicle {int(ag.ids[veh][v])} hits pedestrian {int(ag.ids[ped][p])} "
+                                f"at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
     corners = e_box.reshape(-1, 2)
     dist = sc.map.distance_to_drivable(corners)
     if (dist > 0.3).any():
@@ -356,6 +443,12 @@ def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
                     if sc.light_states[step - 1, col[lane.light_group]] == LightState.RED:
                         problems.append(f"runs a red light at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
                         break
+    if sc.type.startswith("starting_") and log is not None:
+        # the tagged situation: the ego starts through the junction (a permissive turn may wait
+        # for oncoming traffic, but not for the whole scenario)
+        used = {int(lid) for lid in np.unique(log.ego_lane_per_step)}
+        if not any(sc.map.lanes[lid].is_connector for lid in used if lid in sc.map.lanes):
+            problems.append("does not enter the junction")
     if sc.type == "waiting_for_pedestrian_to_cross":
         # the tagged situation: the ego slows well below its start speed for the crossing pedestrian
         v = ego[HISTORY_STEPS:, StateIdx.VX]

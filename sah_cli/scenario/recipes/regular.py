@@ -16,6 +16,7 @@ from sah_cli.scenario.recipes.common import (
     ego_box,
     ego_spec,
     green_at,
+    junction_pedestrians,
     lane_point,
     lanes_where,
     route_from,
@@ -47,6 +48,7 @@ def _with_traffic(plan: Plan, rng: np.random.Generator, gap=(18.0, 60.0), extra_
         from sah_cli.geometry import box_corners
         boxes.append(box_corners(st.x, st.y, st.yaw, st.length + 3, st.width + 2))
     plan.vehicles += spawn_traffic(plan.map, rng, np.array([x, y]), radius, gap, boxes, **kw)
+    plan.pedestrians += junction_pedestrians(plan, rng)
     return plan
 
 
