@@ -150,6 +150,43 @@ def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
     assert blocked.states[-1, StateIdx.VX] < 3.0
 
 
+def test_idm_red_light_ahead_and_behind(small_val14):
+    """nuPlan's IDM stops before a red connector ahead, and stops where it is when the connector
+    its footprint overlaps turns red (the red polygon is at distance 0)."""
+    from sah_cli.sim.types import PlannerInitialization
+    from sah_cli.types import LightState
+
+    sc = next(s for s in small_val14 if s.type == "starting_straight_traffic_light_intersection_traversal")
+    planner = IDMPlanner()
+    planner.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
+    planner.compute_trajectory(_idm_input(sc))
+    path = planner.path
+    conn = next(lid for lid in path.lanes if sc.map.lanes[lid].is_connector)
+    group = sc.map.lanes[conn].light_group
+    start = path.lane_start[conn]
+
+    def plan_from(s: float, light: int) -> np.ndarray:
+        ego = sc.ego[: HISTORY_STEPS + 1].copy()
+        xy, yaw = path.point(s), float(path.heading_at(s))
+        ego[-1, StateIdx.X], ego[-1, StateIdx.Y], ego[-1, StateIdx.YAW] = xy[0], xy[1], yaw
+        ego[-1, StateIdx.VX] = 8.0
+        inp = PlannerInput(iteration=1, time_s=0.1, ego_history=ego, agents=AgentFrame.empty(),
+                           light_states={group: light}, map=sc.map, route=sc.route, goal=sc.goal)
+        states = planner.compute_trajectory(inp).states
+        from sah_cli.geometry import project_points
+        return project_points(path.xy, path.s, states[:, :2])[0], states[:, StateIdx.VX]
+
+    # 40 m before the junction, red: it stops with its front bumper before the connector
+    s_end, v = plan_from(start - 40.0, LightState.RED)
+    assert s_end[-1] + 4.049 <= start + 0.5 and v[-1] < 0.5
+    # inside the connector when it turns red: it brakes to a stop right there (8 m/s, 3 m/s^2)
+    s_end, v = plan_from(start + 3.0, LightState.RED)
+    assert v[-1] == 0.0 and s_end[-1] - (start + 3.0) < 8.0**2 / (2 * 3.0) + 4.0
+    # the same place on green: it drives on
+    s_end, v = plan_from(start + 3.0, LightState.GREEN)
+    assert s_end[-1] - (start + 3.0) > 50.0
+
+
 # ---------------------------------------------------------------------------- runner
 def _tasks(rows_scenarios, cache, planner, observation="auto"):
     cfg = {"planner": planner, "observation": {"name": observation}}

@@ -4,7 +4,9 @@ At the first call the planner fixes its path: the lane the ego is in, followed a
 roadblocks (it never changes lanes; where the route needs a lane change the path ends and the
 planner stops there), then on along the straightest successors. At every call it finds the
 nearest object whose box touches the path corridor (ego half width) ahead of the ego - vehicles,
-pedestrians, bicycles, static objects, and red-light connectors on the path - and integrates IDM
+pedestrians, bicycles, static objects, and red-light connectors on the path (as in nuPlan, a red
+connector that the ego's footprint still overlaps is at distance 0: the ego stops where it is,
+inside the junction if the light turned red behind it; yellow is ignored) - and integrates IDM
 with forward Euler for 16 samples of 0.5 s (8 s). Objects are held at their current position
 (nuPlan's static occupancy map); the lead's speed is its speed projected on the ego's heading
 (negative for oncoming traffic, as in nuPlan).
@@ -143,15 +145,20 @@ class IDMPlanner:
                 out_s += list(s_c[keep].min(1))
                 out_e += list(s_c[keep].max(1))
                 out_v += list(v_along)
-        # red lights: stop before a red connector on the path
+        # red lights: nuPlan puts every red connector of the route into the occupancy map as an
+        # obstacle; one that the ego's footprint still overlaps is at distance 0, so the ego stops
+        # where it is (inside the junction when the light turned red behind it)
+        front, rear = PACIFICA.front_length, PACIFICA.rear_length
         for lid in path.lanes:
             lane = self.map.lanes[lid]
             start = path.lane_start[lid]
-            if start < s_ego - 1.0 or not lane.is_connector or lane.light_group is None:
+            end = start + lane.length
+            if end < s_ego - rear or not lane.is_connector or lane.light_group is None:
                 continue
             if inp.light_states.get(lane.light_group) == LightState.RED:
-                out_s.append(start)
-                out_e.append(start + lane.length)
+                inside = start <= s_ego + front
+                out_s.append(s_ego + front if inside else start)
+                out_e.append(max(end, s_ego + front + 1.0))
                 out_v.append(0.0)
         if path.end_kind == "blocked":
             out_s.append(path.length)
