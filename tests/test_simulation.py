@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -132,21 +133,30 @@ def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
     intended.compute_trajectory(_idm_input(sc))
     limit = float(sc.map.lanes[intended.path.lanes[0]].speed_limit)
     assert intended.target == pytest.approx(max(limit, v_start)) and intended.target != 10.0
-    # a stopped car 70 m ahead on the path: the plan ends behind it, nearly stopped
+    # a stopped car 35 m ahead on the path: the plan ends behind it, nearly stopped; at 70 m it is
+    # beyond nuPlan's 40 m occupancy radius and not seen yet
     path = planner.path
     ego = sc.ego[HISTORY_STEPS]
     from sah_cli.geometry import project_points
 
     s_ego = float(project_points(path.xy, path.s, ego[None, :2])[0][0])
-    xy = path.point(s_ego + 70.0)
-    yaw = float(path.heading_at(s_ego + 70.0))
-    car = AgentFrame(np.array([99]), np.array([0]), np.array([[4.5, 2.0, 1.5]]),
-                     np.array([[xy[0], xy[1], yaw, 0.0, 0.0]]))
-    blocked = planner.compute_trajectory(_idm_input(sc, agents=car))
+
+    def car_at(d: float) -> AgentFrame:
+        xy = path.point(s_ego + d)
+        yaw = float(path.heading_at(s_ego + d))
+        return AgentFrame(np.array([99]), np.array([0]), np.array([[4.5, 2.0, 1.5]]),
+                          np.array([[xy[0], xy[1], yaw, 0.0, 0.0]]))
+
+    far = planner.compute_trajectory(_idm_input(sc, agents=car_at(70.0)))
+    assert np.allclose(far.states, free.states)
+    slow = _idm_input(sc, agents=car_at(35.0))  # at 8 m/s, so that 3 m/s^2 can stop it in time
+    hist = slow.ego_history.copy()
+    hist[-1, StateIdx.VX] = 8.0
+    blocked = planner.compute_trajectory(dataclasses.replace(slow, ego_history=hist))
     end = blocked.states[-1]
     s_end = float(project_points(path.xy, path.s, end[None, :2])[0][0])
-    assert s_end < s_ego + 70.0 - 2.25 - 4.049  # the front bumper stays behind the car's rear
-    assert s_end - s_ego > 20.0  # it drove towards it
+    assert s_end < s_ego + 35.0 - 2.25 - 4.049  # the front bumper stays behind the car's rear
+    assert s_end - s_ego > 10.0  # it drove towards it
     assert blocked.states[-1, StateIdx.VX] < 3.0
 
 

@@ -9,3 +9,4 @@ accel_max: 1.0  # [m/s^2]
 decel_max: 3.0  # [m/s^2]
 samples: 16  # trajectory samples ...
 sample_interval: 0.5  # ... every 0.5 s (8 s)
+occupancy_map_radius: 40.0  # [m] objects farther from the ego's centre are not seen (nuPlan: 40)

@@ -45,10 +45,12 @@ class IDMPlannerConfig:
     exponent: float = 4.0
     samples: int = 16
     sample_interval: float = 0.5  # [s]
+    occupancy_map_radius: float = 40.0  # [m] objects farther from the ego's centre are not seen
     path_extension: float = 150.0  # [m] straight-ahead continuation after the route
 
     def __post_init__(self) -> None:
-        for name in ("target_velocity", "headway_time", "accel_max", "decel_max", "sample_interval"):
+        for name in ("target_velocity", "headway_time", "accel_max", "decel_max", "sample_interval",
+                     "occupancy_map_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"idm planner: {name} must be positive, got {getattr(self, name)}")
         if self.min_gap_to_lead_agent < 0 or self.samples < 1:
@@ -128,7 +130,10 @@ class IDMPlanner:
             st = ag.states
             # Shape: (N, 4, 2) object corners, projected on the path.
             corners = box_corners(st[:, 0], st[:, 1], st[:, 2], ag.size[:, 0], ag.size[:, 1])
-            near = np.hypot(st[:, 0] - inp.ego_state[0], st[:, 1] - inp.ego_state[1]) < 120.0
+            yaw0 = float(inp.ego_state[StateIdx.YAW])
+            cx = inp.ego_state[0] + PACIFICA.rear_axle_to_center * np.cos(yaw0)
+            cy = inp.ego_state[1] + PACIFICA.rear_axle_to_center * np.sin(yaw0)
+            near = np.hypot(st[:, 0] - cx, st[:, 1] - cy) < self.cfg.occupancy_map_radius
             if near.any():
                 c = corners[near].reshape(-1, 2)
                 s_c, lat_c = project_points(path.xy, path.s, c)

@@ -229,7 +229,7 @@ class ExpertWorld:
         self.vehs: list[_Veh] = []
         self._env_cache: dict = {}
         self._path_cache: dict = {}
-        self._ped_occ: dict = {}  # (pedestrian, x, y) -> its occupant entries (it often stands still)
+        self._ped_tables: dict = {}  # pedestrian -> its walk sampled against the lanes it crosses
         for spec in vehicles:
             lanes, kind = follow_route(road_map, spec.lane, spec.route, 0.0)
             if kind == "exit" and spec.stop_at_end:
@@ -380,23 +380,45 @@ class ExpertWorld:
         for lid, s_in, k in self.static_occ:
             occ.append((lid, s_in, 0.0, 0.0, -1 - k, "static"))
         for m in np.flatnonzero(ped_on):
-            key = (int(m), round(float(ped_xy[m, 0]), 2), round(float(ped_xy[m, 1]), 2))
-            if key in self._ped_occ:
-                occ += self._ped_occ[key]
-                continue
-            n_before = len(occ)
+            occ += self._ped_occupancy(int(m), ped_xy[m])
+        return _Occ(occ)
+
+    def _ped_table(self, m: int) -> tuple[Array, Array, list[tuple[int, Array]]]:
+        """Pedestrian ``m``'s walk, sampled once: along-walk positions ``[K]`` of the samples, the
+        walking direction, and for every lane the walk crosses the samples' arc lengths ``[K, 3]``
+        on it (centre and +-0.9 m across) with ``inf`` where a sample lies outside the lane."""
+        if m not in self._ped_tables:
             ped = self.peds[m]
             d = ped.end - ped.start
-            d = d / max(np.linalg.norm(d), 1e-6)
-            seg = shapely.LineString([ped_xy[m] - d * 0.5, ped_xy[m] + d * 2.5]).buffer(0.9)
-            for lid in self.map.lanes_in_box(*seg.bounds):
+            length = float(np.linalg.norm(d))
+            u = d / length if length > 1e-6 else np.array([1.0, 0.0])
+            nrm = np.array([-u[1], u[0]])
+            ws = np.arange(-1.4, length + 3.4 + 1e-9, 0.25)
+            pts = ped.start[None, None] + ws[:, None, None] * u + np.array([-0.9, 0.0, 0.9])[None, :, None] * nrm
+            walk = shapely.LineString([ped.start - 1.4 * u, ped.start + (length + 3.4) * u]).buffer(0.9)
+            table = []
+            for lid in self.map.lanes_in_box(*walk.bounds):
                 lane = self.map.lanes[lid]
-                if lane.polygon.intersects(seg):
-                    s, _ = project_points(lane.centerline, lane.s, np.array(seg.exterior.coords))
-                    occ.append((lid, float(s.min()), 0.0, 0.0, -1000 - m, "ped"))
-            self._ped_occ = {k: v for k, v in self._ped_occ.items() if k[0] != m}  # keep the latest only
-            self._ped_occ[key] = occ[n_before:]
-        return _Occ(occ)
+                if not lane.polygon.intersects(walk):
+                    continue
+                s, lat = project_points(lane.centerline, lane.s, pts.reshape(-1, 2))
+                inside = (np.abs(lat) <= lane.width / 2) & (s >= 0.0) & (s <= lane.length)
+                table.append((lid, np.where(inside, s, np.inf).reshape(-1, 3)))
+            self._ped_tables[m] = (ws, u, table)
+        return self._ped_tables[m]
+
+    def _ped_occupancy(self, m: int, xy: Array) -> list[tuple]:
+        """The lanes pedestrian ``m`` at ``xy`` blocks: the stretch from 0.5 m behind to 2.5 m ahead
+        of it along its walk (about 2 s of walking), 0.9 m wide either side."""
+        ws, u, table = self._ped_table(m)
+        w = float(np.dot(xy - self.peds[m].start, u))
+        win = (ws >= w - 1.4) & (ws <= w + 3.4)
+        out = []
+        for lid, s in table:
+            s_win = s[win]
+            if np.isfinite(s_win).any():
+                out.append((lid, float(max(s_win.min(), 0.0)), 0.0, 0.0, -1000 - m, "ped"))
+        return out
 
     def _bypass_offset(self, s: float | Array) -> Array:
         if self.bypass_plan is None:
