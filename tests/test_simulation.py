@@ -333,3 +333,49 @@ def test_av2_split_runs_real_logs_and_reports_a_broken_folder(tmp_path, capsys):
     bad = df.loc["av2/broken-log"]
     assert bad["status"] == "failed" and "city_SE3_egovehicle.feather" in bad["error"]
     assert "\n" not in bad["error"]
+
+
+def _sah_process(args: list[str], cache_dir) -> "subprocess.Popen":
+    import subprocess
+    import sys
+
+    env = dict(os.environ, SAH_CACHE_DIR=str(cache_dir))
+    code = "import sys; from sah_cli.cli.main import main; sys.exit(main())"
+    return subprocess.Popen([sys.executable, "-c", code, *args], env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_ctrl_c_then_rerun_finishes_without_redoing_rows(cache_dir, small_interplan, tmp_path):
+    """A real SIGINT to the whole `sah simulate` process group (as Ctrl-C in a terminal) keeps the
+    finished rows and a valid partial results file; the rerun skips them and equals a clean run."""
+    import signal
+    import time
+
+    args = ["simulate", "--split", "interplan", "split.per_type=1", "planner=idm", "max_steps=60",
+            "worker=process", "worker.workers=2"]
+    out = tmp_path / "interrupted"
+    proc = _sah_process([*args, "--out", str(out)], cache_dir)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "rows").glob("*.json"))) < 2 and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    kept = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
+    assert 2 <= len(kept) < 8
+    partial = pd.read_csv(out / "results.csv")
+    assert len(partial) == len(kept) and (partial["status"] == "ok").all()
+    assert "interrupted" in err
+
+    rerun = _sah_process([*args, "--out", str(out)], cache_dir)
+    _, err = rerun.communicate(timeout=300)
+    assert rerun.returncode == 0, err
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json") if p.name in kept} == kept
+    clean = _sah_process([*args, "--out", str(tmp_path / "clean")], cache_dir)
+    _, err = clean.communicate(timeout=300)
+    assert clean.returncode == 0, err
+    a = pd.read_csv(out / "results.csv").sort_values("scenario_id").reset_index(drop=True)
+    b = pd.read_csv(tmp_path / "clean" / "results.csv").sort_values("scenario_id").reset_index(drop=True)
+    assert len(a) == 8 and list(a["scenario_id"]) == list(b["scenario_id"])
+    assert np.array_equal(a["score"].to_numpy(), b["score"].to_numpy())
