@@ -160,6 +160,37 @@ def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
     assert blocked.states[-1, StateIdx.VX] < 3.0
 
 
+def test_idm_brakes_for_an_object_touching_its_footprint(small_val14):
+    """nuPlan unites the corridor with the ego's footprint: a car overlapping the ego's rear is the
+    lead at distance 0 (hard braking); one a metre behind the rear bumper is not seen."""
+    from sah_cli.sim.types import PACIFICA, PlannerInitialization
+
+    sc = next(s for s in small_val14 if s.type == "high_magnitude_speed")
+    planner = IDMPlanner()
+    planner.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
+
+    def plan(agents=None) -> np.ndarray:
+        inp = _idm_input(sc, agents=agents)
+        hist = inp.ego_history.copy()
+        hist[-1, StateIdx.VX] = 8.0  # below the 10 m/s target: free road means accelerating
+        return planner.compute_trajectory(dataclasses.replace(inp, ego_history=hist)).states
+
+    ego = sc.ego[HISTORY_STEPS]
+    yaw = float(ego[StateIdx.YAW])
+    back = np.array([np.cos(yaw), np.sin(yaw)])
+
+    def follower(gap: float) -> AgentFrame:
+        # a 4.5 m car whose front bumper is ``gap`` behind the ego's rear bumper (negative: overlap)
+        c = ego[:2] - back * (PACIFICA.rear_length + gap + 2.25)
+        return AgentFrame(np.array([7]), np.array([0]), np.array([[4.5, 2.0, 1.5]]),
+                          np.array([[c[0], c[1], yaw, 11.0, 0.0]]))
+
+    free = plan()
+    assert free[1, StateIdx.VX] > 8.0
+    assert np.allclose(plan(follower(1.0)), free)
+    assert plan(follower(-0.5))[1, StateIdx.VX] == pytest.approx(8.0 - 3.0 * 0.5)  # decel_max
+
+
 def test_idm_red_light_ahead_and_behind(small_val14):
     """nuPlan's IDM stops before a red connector ahead, and stops where it is when the connector
     its footprint overlaps turns red (the red polygon is at distance 0)."""

@@ -3,8 +3,10 @@
 At the first call the planner fixes its path: the lane the ego is in, followed along the route's
 roadblocks (it never changes lanes; where the route needs a lane change the path ends and the
 planner stops there), then on along the straightest successors. At every call it finds the
-nearest object whose box touches the path corridor (ego half width) ahead of the ego - vehicles,
-pedestrians, bicycles, static objects, and red-light connectors on the path (as in nuPlan, a red
+nearest object whose box touches the path corridor (ego half width) ahead of the ego or the ego's
+own footprint (then at distance 0, as nuPlan unites the corridor with the footprint: a car that
+ran into the ego from behind makes it brake) - vehicles, pedestrians, bicycles, static objects
+within 40 m, and red-light connectors on the path (as in nuPlan, a red
 connector that the ego's footprint still overlaps is at distance 0: the ego stops where it is,
 inside the junction if the light turned red behind it; yellow is ignored) - and integrates IDM
 with forward Euler for 16 samples of 0.5 s (8 s). Objects are held at their current position
@@ -147,8 +149,14 @@ class IDMPlanner:
                 # nuPlan: the object's speed projected on the ego's heading, not clamped
                 ego_yaw = float(inp.ego_state[StateIdx.YAW])
                 v_along = st[idx, 3] * np.cos(ego_yaw) + st[idx, 4] * np.sin(ego_yaw)
-                out_s += list(s_c[keep].min(1))
-                out_e += list(s_c[keep].max(1))
+                s_min, s_max = s_c[keep].min(1), s_c[keep].max(1)
+                # nuPlan's corridor is united with the ego's footprint: an object touching the
+                # footprint (a car that ran into the ego from behind, one cutting in alongside)
+                # is the lead at distance 0
+                front, rear = PACIFICA.front_length, PACIFICA.rear_length
+                touching = (s_min < s_ego + front) & (s_max > s_ego - rear)
+                out_s += list(np.where(touching, s_ego + front, s_min))
+                out_e += list(np.where(touching, np.maximum(s_max, s_ego + front + 0.01), s_max))
                 out_v += list(v_along)
         # red lights: nuPlan puts every red connector of the route into the occupancy map as an
         # obstacle; one that the ego's footprint still overlaps is at distance 0, so the ego stops
