@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -366,9 +368,7 @@ def test_av2_split_runs_real_logs_and_reports_a_broken_folder(tmp_path, capsys):
     assert "\n" not in bad["error"]
 
 
-def _sah_process(args: list[str], cache_dir) -> "subprocess.Popen":
-    import subprocess
-    import sys
+def _sah_process(args: list[str], cache_dir) -> subprocess.Popen:
 
     env = dict(os.environ, SAH_CACHE_DIR=str(cache_dir))
     code = "import sys; from sah_cli.cli.main import main; sys.exit(main())"

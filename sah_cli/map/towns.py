@@ -5,8 +5,9 @@ column) has a lane count and speed limit of its own; roads may bend (Pittsburgh)
 links are missing, which makes T-junctions. Junctions where three or more roads meet are
 signalised; opposing approaches share a phase (their offside turns are permissive: they give way
 to the oncoming traffic, as at most junctions of nuPlan's cities), an approach with no opposite
-has a phase of its own. Two-road nodes are unsignalised bends. Singapore drives on the left. Las Vegas has pick-up/drop-off bays beside the nearside lane.
-Several roads carry a mid-block crosswalk.
+has a phase of its own. Two-road nodes are unsignalised bends. Singapore drives on the left. Las
+Vegas has pick-up/drop-off bays beside the nearside lane. Several roads carry a mid-block
+crosswalk.
 """
 
 from __future__ import annotations
