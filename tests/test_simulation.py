@@ -410,3 +410,21 @@ def test_ctrl_c_then_rerun_finishes_without_redoing_rows(cache_dir, small_interp
     b = pd.read_csv(tmp_path / "clean" / "results.csv").sort_values("scenario_id").reset_index(drop=True)
     assert len(a) == 8 and list(a["scenario_id"]) == list(b["scenario_id"])
     assert np.array_equal(a["score"].to_numpy(), b["score"].to_numpy())
+
+
+def test_resume_key_holds_the_scenario_digest(tmp_path):
+    """A row simulated on a scenario whose content has changed since (another generator version,
+    same id) must not be reused: the scenario digest is part of each task's key."""
+    from omegaconf import OmegaConf
+
+    from sah_cli.cli.simulate import build_tasks
+
+    cfg = OmegaConf.create({"planner": {"name": "idm"}, "observation": {"name": "auto"},
+                            "controller": {"name": "two_stage"}, "max_steps": None, "seed": 0, "logs": False,
+                            "viz": False, "out": str(tmp_path), "split": {"name": "val14"}})
+    row = {"id": "val14/stopping_with_lead/000", "type": "stopping_with_lead", "digest": "aaaa"}
+    same = build_tasks(cfg, [row, dict(row)], tmp_path)
+    changed = build_tasks(cfg, [dict(row, digest="bbbb")], tmp_path)
+    assert same[0].config_hash == same[1].config_hash != changed[0].config_hash
+    other_planner = build_tasks(OmegaConf.merge(cfg, {"planner": {"name": "log_replay"}}), [row], tmp_path)
+    assert other_planner[0].config_hash != same[0].config_hash

@@ -34,11 +34,13 @@ def build_tasks(cfg: DictConfig, rows: list[dict], cache: Path) -> list:
     observation = OmegaConf.to_container(cfg.observation, resolve=True)
     key = {"planner": planner, "observation": observation, "controller": cfg.controller.name,
            "max_steps": cfg.max_steps, "seed": cfg.seed, "logs": bool(cfg.logs), "viz": bool(cfg.viz)}
-    h = config_hash(key)
     out = Path(cfg.out)
+    # the scenario's content digest is part of the key: a row simulated on a scenario that has
+    # since been regenerated differently (another generator version) is not reused on resume
     return [Task(scenario_id=r["id"], scenario_type=r["type"], scenario_file=str(cache_file(cache, r["id"])),
                  split=cfg.split.name, planner=planner, observation=observation, controller=cfg.controller.name,
-                 config_hash=h, logs_dir=str(out / "logs") if cfg.logs else None,
+                 config_hash=config_hash({**key, "scenario": r.get("digest")}),
+                 logs_dir=str(out / "logs") if cfg.logs else None,
                  viz_dir=str(out / "viz") if cfg.viz else None,
                  max_steps=cfg.max_steps, seed=int(cfg.seed)) for r in rows]
 
