@@ -126,13 +126,14 @@ class IDMPlanner:
         of everything touching the corridor ahead of the ego."""
         path = self.path
         half = PACIFICA.half_width
+        front, rear = PACIFICA.front_length, PACIFICA.rear_length
+        yaw0 = float(inp.ego_state[StateIdx.YAW])
         out_s, out_e, out_v = [], [], []
         ag = inp.agents
         if len(ag):
             st = ag.states
             # Shape: (N, 4, 2) object corners, projected on the path.
             corners = box_corners(st[:, 0], st[:, 1], st[:, 2], ag.size[:, 0], ag.size[:, 1])
-            yaw0 = float(inp.ego_state[StateIdx.YAW])
             cx = inp.ego_state[0] + PACIFICA.rear_axle_to_center * np.cos(yaw0)
             cy = inp.ego_state[1] + PACIFICA.rear_axle_to_center * np.sin(yaw0)
             near = np.hypot(st[:, 0] - cx, st[:, 1] - cy) < self.cfg.occupancy_map_radius
@@ -147,13 +148,11 @@ class IDMPlanner:
                 keep = inside & on_path
                 idx = np.flatnonzero(near)[keep]
                 # nuPlan: the object's speed projected on the ego's heading, not clamped
-                ego_yaw = float(inp.ego_state[StateIdx.YAW])
-                v_along = st[idx, 3] * np.cos(ego_yaw) + st[idx, 4] * np.sin(ego_yaw)
+                v_along = st[idx, 3] * np.cos(yaw0) + st[idx, 4] * np.sin(yaw0)
                 s_min, s_max = s_c[keep].min(1), s_c[keep].max(1)
                 # nuPlan's corridor is united with the ego's footprint: an object touching the
                 # footprint (a car that ran into the ego from behind, one cutting in alongside)
                 # is the lead at distance 0
-                front, rear = PACIFICA.front_length, PACIFICA.rear_length
                 touching = (s_min < s_ego + front) & (s_max > s_ego - rear)
                 out_s += list(np.where(touching, s_ego + front, s_min))
                 out_e += list(np.where(touching, np.maximum(s_max, s_ego + front + 0.01), s_max))
@@ -161,7 +160,6 @@ class IDMPlanner:
         # red lights: nuPlan puts every red connector of the route into the occupancy map as an
         # obstacle; one that the ego's footprint still overlaps is at distance 0, so the ego stops
         # where it is (inside the junction when the light turned red behind it)
-        front, rear = PACIFICA.front_length, PACIFICA.rear_length
         for lid in path.lanes:
             lane = self.map.lanes[lid]
             start = path.lane_start[lid]

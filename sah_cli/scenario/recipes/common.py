@@ -112,6 +112,16 @@ CROSSING_RADIUS = 160.0
 _CROSSWALK_GROUPS: dict[str, dict[int, int]] = {}
 
 
+def crosswalk_crossing(cw) -> tuple[Array, Array, float]:
+    """A crosswalk polygon's centre ``[2]``, unit long axis ``[2]`` and the half length [m] of a
+    walk along it from kerb to kerb (1 m beyond each end)."""
+    c = np.array(cw.centroid.coords[0])
+    rect = np.array(cw.minimum_rotated_rectangle.exterior.coords)[:4]
+    e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
+    axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
+    return c, axis / np.linalg.norm(axis), max(np.linalg.norm(e1), np.linalg.norm(e2)) / 2 + 1.0
+
+
 def crosswalk_groups(road_map: RoadMap) -> dict[int, int]:
     """Crosswalk index -> the light group of the approach it lies across (signalised junctions)."""
     if road_map.name not in _CROSSWALK_GROUPS:
@@ -142,8 +152,7 @@ def junction_pedestrians(plan: Plan, rng: np.random.Generator, radius: float = C
     t = np.arange(t0 - 15.0, t_end, 0.1)
     out = []
     for k, group in sorted(crosswalk_groups(m).items()):
-        cw = m.crosswalks[k]
-        c = np.array(cw.centroid.coords[0])
+        c, axis, half = crosswalk_crossing(m.crosswalks[k])
         if np.hypot(c[0] - ex, c[1] - ey) > radius:
             continue
         prog = next((p for p in programs.values() if any(group in ph for ph in p.phases)), None)
@@ -151,11 +160,6 @@ def junction_pedestrians(plan: Plan, rng: np.random.Generator, radius: float = C
             continue
         red = prog.states(t)[group] == LightState.RED
         onsets = t[1:][red[1:] & ~red[:-1]]
-        rect = np.array(cw.minimum_rotated_rectangle.exterior.coords)[:4]
-        e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
-        axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
-        half = float(np.linalg.norm(axis)) / 2 + 1.0
-        axis = axis / np.linalg.norm(axis)
         # each red onset: a first walker with probability ``chance``, a second with chance / 2
         walkers = [float(onset) for onset in onsets for p in (chance, chance / 2) if rng.random() < p]
         for onset in walkers:
@@ -416,7 +420,6 @@ def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
             k, step = np.argwhere(hit)[0]
             problems.append(f"collides with agent {int(ag.ids[k])} ({AgentType(int(ag.types[k])).name.lower()}) "
                             f"at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
-    if ag.num_agents:
         # no vehicle of the log runs into a pedestrian
         ped = ag.types == AgentType.PEDESTRIAN
         veh = ag.types == AgentType.VEHICLE

@@ -13,6 +13,7 @@ from sah_cli.scenario.recipes.common import (
     Plan,
     RecipeRejected,
     approach_lanes,
+    crosswalk_crossing,
     ego_box,
     ego_spec,
     green_at,
@@ -240,11 +241,7 @@ def waiting_for_pedestrian_to_cross(rng, town):
     plan = Plan(town=town, map=m, duration_s=DURATION,
                 vehicles=[ego_spec(m, lane, s_cw[0] - dist, speed, route, rng)])
     # the pedestrian walks across the whole road along the crosswalk's long axis
-    rect = np.array(cw.minimum_rotated_rectangle.exterior.coords)[:4]
-    e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
-    axis = e1 if np.linalg.norm(e1) > np.linalg.norm(e2) else e2
-    axis = axis / np.linalg.norm(axis)
-    half = max(np.linalg.norm(e1), np.linalg.norm(e2)) / 2 + 1.0
+    _, axis, half = crosswalk_crossing(cw)
     sgn = 1.0 if rng.random() < 0.5 else -1.0
     start, end = c - sgn * axis * half, c + sgn * axis * half
     plan.pedestrians.append(PedestrianSpec(start=start, end=end, speed=float(rng.uniform(1.1, 1.5)),
