@@ -376,40 +376,99 @@ def _sah_process(args: list[str], cache_dir) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
-def test_ctrl_c_then_rerun_finishes_without_redoing_rows(cache_dir, small_interplan, tmp_path):
-    """A real SIGINT to the whole `sah simulate` process group (as Ctrl-C in a terminal) keeps the
-    finished rows and a valid partial results file; the rerun skips them and equals a clean run."""
-    import signal
+def _wait_for(condition, proc: subprocess.Popen, what: str, hang_guard_s: float = 600.0) -> None:
+    """Wait until ``condition()`` holds. Nothing races here: the gate planner holds the run until
+    the test opens the gate, so the condition is bound to come; the guard only stops a hung test."""
     import time
 
-    args = ["simulate", "--split", "interplan", "split.per_type=1", "planner=idm", "max_steps=60",
-            "worker=process", "worker.workers=2"]
-    out = tmp_path / "interrupted"
-    proc = _sah_process([*args, "--out", str(out)], cache_dir)
-    deadline = time.time() + 120
-    while time.time() < deadline and len(list((out / "rows").glob("*.json"))) < 2 and proc.poll() is None:
+    start = time.monotonic()
+    while not condition():
+        assert proc.poll() is None, f"the run ended while waiting for {what}: {proc.communicate()[1]}"
+        assert time.monotonic() - start < hang_guard_s, f"no {what} after {hang_guard_s:.0f} s"
         time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be interrupted"
-    os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    kept = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
-    assert 2 <= len(kept) < 8
-    partial = pd.read_csv(out / "results.csv")
-    assert len(partial) == len(kept) and (partial["status"] == "ok").all()
-    assert "interrupted" in err
 
-    rerun = _sah_process([*args, "--out", str(out)], cache_dir)
-    _, err = rerun.communicate(timeout=300)
+
+@pytest.fixture(scope="module")
+def gated_interplan(cache_dir, small_interplan, tmp_path_factory):
+    """The arguments of a gated 8-scenario interplan run (IDM behind the gate planner: the first two
+    scenarios run free, every other one waits at its first call until ``gate/open`` exists), and the
+    results of the same run finished without interruption."""
+    gate = tmp_path_factory.mktemp("gate")
+    free = [s.id for s in small_interplan[:2]]
+    args = ["simulate", "--split", "interplan", "split.per_type=1", "planner=idm", "planner.name=gate",
+            "+planner.inner=idm", f"+planner.gate_dir={gate}", f"+planner.free=[{','.join(free)}]",
+            "max_steps=60", "worker=process", "worker.workers=2"]
+    clean_out = tmp_path_factory.mktemp("clean")
+    (gate / "open").touch()
+    clean = _sah_process([*args, "--out", str(clean_out)], cache_dir)
+    _, err = clean.communicate(timeout=600)
+    assert clean.returncode == 0, err
+    (gate / "open").unlink()
+    clean_rows = pd.read_csv(clean_out / "results.csv").sort_values("scenario_id").reset_index(drop=True)
+    assert len(clean_rows) == 8 and (clean_rows["status"] == "ok").all()
+    return {"args": args, "gate": gate, "free": free, "clean": clean_rows}
+
+
+def _interrupt(gated, cache_dir, out: Path, sig: int) -> tuple[int, str]:
+    """Run until both workers are held at the gate (the two free scenarios done), then send ``sig``
+    to the whole process group; check that exactly the free scenarios' rows are on disk, whole."""
+    gate = gated["gate"]
+    for marker in gate.glob("*.held"):
+        marker.unlink()
+    (gate / "open").unlink(missing_ok=True)
+    proc = _sah_process([*gated["args"], "--out", str(out)], cache_dir)
+    rows = out / "rows"
+    _wait_for(lambda: len(list(rows.glob("*.json"))) >= 2 and len(list(gate.glob("*.held"))) >= 2, proc,
+              "two finished rows and two scenarios held at the gate")
+    os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=300)
+    names = sorted(p.name for p in rows.glob("*.json"))
+    assert names == sorted(f"{sid.replace('/', '__')}.json" for sid in gated["free"])
+    for path in rows.glob("*.json"):  # every row file on disk is whole
+        assert json.loads(path.read_text())["row"]["status"] == "ok"
+    return proc.returncode, err
+
+
+def _rerun_equals_clean(gated, cache_dir, out: Path) -> None:
+    """Open the gate and rerun into ``out``: the kept rows are not redone, results.csv is rebuilt
+    with all 8 scenarios and its scores equal the uninterrupted run's."""
+    kept = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
+    (gated["gate"] / "open").touch()
+    rerun = _sah_process([*gated["args"], "--out", str(out)], cache_dir)
+    _, err = rerun.communicate(timeout=600)
     assert rerun.returncode == 0, err
     assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json") if p.name in kept} == kept
-    clean = _sah_process([*args, "--out", str(tmp_path / "clean")], cache_dir)
-    _, err = clean.communicate(timeout=300)
-    assert clean.returncode == 0, err
     a = pd.read_csv(out / "results.csv").sort_values("scenario_id").reset_index(drop=True)
-    b = pd.read_csv(tmp_path / "clean" / "results.csv").sort_values("scenario_id").reset_index(drop=True)
+    b = gated["clean"]
     assert len(a) == 8 and list(a["scenario_id"]) == list(b["scenario_id"])
     assert np.array_equal(a["score"].to_numpy(), b["score"].to_numpy())
+
+
+def test_ctrl_c_then_rerun_finishes_without_redoing_rows(gated_interplan, cache_dir, tmp_path):
+    """A real SIGINT to the whole `sah simulate` process group (as Ctrl-C in a terminal) while both
+    workers are provably inside a scenario: exit 130 without waiting for them, the finished rows
+    and a valid partial results file kept; the rerun skips the kept rows and equals a clean run."""
+    import signal
+
+    out = tmp_path / "interrupted"
+    rc, err = _interrupt(gated_interplan, cache_dir, out, signal.SIGINT)
+    assert rc == 130, err
+    assert "interrupted" in err
+    partial = pd.read_csv(out / "results.csv")
+    assert len(partial) == 2 and (partial["status"] == "ok").all()
+    _rerun_equals_clean(gated_interplan, cache_dir, out)
+
+
+def test_hard_kill_then_rerun_rebuilds_the_results(gated_interplan, cache_dir, tmp_path):
+    """SIGKILL of the whole process group (no handler runs): the row files on disk are whole, and
+    the rerun rebuilds results.csv with scores equal to a clean run."""
+    import signal
+
+    out = tmp_path / "killed"
+    rc, _ = _interrupt(gated_interplan, cache_dir, out, signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    assert not (out / "results.csv").exists()  # nothing got to write it
+    _rerun_equals_clean(gated_interplan, cache_dir, out)
 
 
 def test_resume_key_holds_the_scenario_digest(tmp_path):

@@ -209,28 +209,41 @@ def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> 
         n = worker.get("workers") or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                       else (os.cpu_count() or 1))
         n = max(1, min(int(n), len(tasks)))
-        with ProcessPoolExecutor(max_workers=n, initializer=_init_worker) as pool:
+        pool = ProcessPoolExecutor(max_workers=n, initializer=_init_worker)
+        try:
             pending = {pool.submit(simulate_task, t): t for t in tasks}
-            try:
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        task = pending.pop(fut)
-                        try:
-                            row = fut.result()
-                        except Exception as exc:  # the worker process died (memory, signal)
-                            row = _failed_row(task, f"worker crashed: {type(exc).__name__}: {exc}",
-                                              task.observation.get("name", "auto"))
-                        on_row(row)
-            except KeyboardInterrupt:
-                for fut in pending:
-                    fut.cancel()
-                raise
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = pending.pop(fut)
+                    try:
+                        row = fut.result()
+                    except Exception as exc:  # the worker process died (memory, signal)
+                        row = _failed_row(task, f"worker crashed: {type(exc).__name__}: {exc}",
+                                          task.observation.get("name", "auto"))
+                    on_row(row)
+        except BaseException:  # Ctrl-C (or a failing on_row): stop now, do not finish the queued tasks
+            _terminate(pool)
+            raise
+        pool.shutdown(wait=True)
         return
     if name == "ray":
         _execute_ray(tasks, worker, on_row)
         return
     raise SahError(f"unknown worker '{name}'; valid: sequential, process, ray")
+
+
+def _terminate(pool) -> None:
+    """Cancel what has not started and end the worker processes (a Ctrl-C must not wait for the
+    scenarios already handed to the workers: with a slow planner that is minutes). Their rows are
+    lost; the finished ones are on disk already."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # no public API before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(timeout=30)
 
 
 def _execute_ray(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> None:

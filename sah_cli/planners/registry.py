@@ -24,10 +24,19 @@ def _fields(cls, cfg: dict, planner: str) -> dict:
     return {k: v for k, v in cfg.items() if k in names}
 
 
+#: Test support, accepted but not offered to users (``sah_cli.planners.gate``).
+HIDDEN = ("gate",)
+
+
 def check_planner(cfg: dict) -> None:
     """Raise the error :func:`build_planner` would raise for this config, without a scenario
     (so a bad planner config stops a run before any scenario is simulated)."""
     name = cfg.get("name")
+    if name == "gate":
+        from sah_cli.planners.gate import inner_config
+
+        check_planner(inner_config(cfg))
+        return
     if name not in PLANNERS:
         raise SahError(f"unknown planner '{name}'; valid: {', '.join(PLANNERS)}")
     if name in PENDING:
@@ -50,6 +59,12 @@ def check_planner(cfg: dict) -> None:
 def build_planner(cfg: dict, scenario: Scenario | None):
     """A fresh planner for one scenario (``cfg`` is the plain dict of the planner config)."""
     name = cfg.get("name")
+    if name == "gate":
+        from sah_cli.planners.gate import GatePlanner, inner_config
+
+        sid = scenario.id if scenario is not None else ""
+        return GatePlanner(build_planner(inner_config(cfg), scenario), sid, cfg["gate_dir"],
+                           held=sid not in set(cfg.get("free") or ()))
     if name not in PLANNERS:
         raise SahError(f"unknown planner '{name}'; valid: {', '.join(PLANNERS)}")
     if name in PENDING:
