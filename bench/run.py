@@ -78,6 +78,19 @@ def bench_simulation(cache: Path) -> dict:
     return out
 
 
+def bench_render(cache: Path) -> dict:
+    """One `sah scenarios --render` PNG (the first interplan scenario, with its logged ego path
+    drawn as the driven path), after one warm-up render (font cache etc.)."""
+    from sah_cli.scenario.render import render_scenario
+    from sah_cli.scenario.splits import load_split, split_spec
+
+    sc = next(iter(load_split(split_spec("interplan"), cache, limit=1, workers=2)))
+    with tempfile.TemporaryDirectory() as tmp:
+        render_scenario(sc, Path(tmp) / "warm.png")
+        ms = 1e3 * _timed(lambda: render_scenario(sc, Path(tmp) / "timed.png", driven=sc.ego[20:, :3]), reps=5)
+    return {"render_scenario_ms_median": round(ms, 1)}
+
+
 def bench_simulate_cli(cache: Path) -> dict:
     """Wall time of `sah simulate --split interplan planner=idm` (scenarios already cached)."""
     import subprocess
@@ -97,6 +110,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         results.update(bench_generation(Path(tmp)))
         results.update(bench_simulation(Path(tmp)))
+        results.update(bench_render(Path(tmp)))
         results.update(bench_simulate_cli(Path(tmp)))
     try:
         from sah_cli.planners.pdm.bench import bench_pdm

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -602,7 +601,8 @@ def test_evaluate_failures_and_off_map(road_map):
         evaluate(sc, run_of(expert), benchmark="carla")
 
 
-def test_evaluate_is_fast(road_map):
+def test_evaluate_many_agents(road_map):
+    # 40 agents over 151 steps (the cost of `evaluate` is measured by `make bench`, not here)
     rng = np.random.default_rng(0)
     T, N = 151, 40
     expert = drive(30, 10)
@@ -617,8 +617,10 @@ def test_evaluate_is_fast(road_map):
     st[..., 3] = v[:, None]
     ag = AgentHistory(np.arange(N), np.zeros(N, np.int64), np.tile([4.8, 2.0, 1.5], (N, 1)), st, np.ones((N, T), bool))
     run = run_of(sc.ego[HISTORY_STEPS:], ag)
-    evaluate(sc, run, benchmark="interplan")
-    t0 = time.perf_counter()
-    for _ in range(3):
-        evaluate(sc, run, benchmark="interplan")
-    assert (time.perf_counter() - t0) / 3 < 0.5  # generous bound for a shared 2-core CI; typical is far lower
+    out = evaluate(sc, run, benchmark="interplan")
+    assert tuple(out) == RESULT_KEYS and all(isinstance(v, float) for v in out.values())
+    again = evaluate(sc, run, benchmark="interplan")
+    assert {k: v for k, v in again.items() if v == v} == {k: v for k, v in out.items() if v == v}
+    # the agents are seen: a finite time to collision, which an empty road does not have
+    assert math.isfinite(out["min_ttc_s"])
+    assert evaluate(sc, run_of(sc.ego[HISTORY_STEPS:]), benchmark="interplan")["min_ttc_s"] == math.inf

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import struct
-import time
 import zlib
 from pathlib import Path
 
@@ -360,11 +359,11 @@ def test_render_many_names_files(scenario, tmp_path):
     assert paths[0].is_file() and _png_size(paths[0]) == (800, 800)
 
 
-def test_render_is_fast(scenario, tmp_path):
-    render_scenario(scenario, tmp_path / "warm.png")  # font cache etc.
-    t0 = time.perf_counter()
-    render_scenario(scenario, tmp_path / "timed.png", driven=scenario.ego[20:, :3])
-    assert time.perf_counter() - t0 < 1.0
+def test_render_with_logged_driven_path(scenario, tmp_path):
+    # a [K, 3] driven path taken from the log renders (its speed is measured by `make bench`)
+    out = render_scenario(scenario, tmp_path / "driven.png", driven=scenario.ego[20:, :3])
+    assert out == tmp_path / "driven.png" and _png_size(out) == (800, 800)
+    assert _colour_mask(_read_rgb(out), render.DRIVEN, tol=0.1).sum() > 20
 
 
 def test_helper_geometry_is_consistent():
