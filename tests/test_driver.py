@@ -10,8 +10,9 @@ from sah_cli.scenario.driver import PACIFICA, DriverParams, StaticSpec, VehicleS
 from sah_cli.types import AgentType, LightState, StateIdx, TurnKind
 
 
-def road(n_lanes: int = 2, length: float = 400.0, with_light: bool = False) -> RoadMap:
-    """Straight eastbound road with ``n_lanes`` lanes (lane 1 leftmost), optional signalised connector."""
+def road(n_lanes: int = 2, length: float = 400.0, with_light: bool = False, light_offset_s: float = 0.0) -> RoadMap:
+    """Straight eastbound road with ``n_lanes`` lanes (lane 1 leftmost), optional signalised connector
+    (group 7: green for 10 s from cycle time 0, 3 s yellow, then red; 50 s cycle)."""
     lanes, w = {}, 3.5
     xs = np.arange(0.0, length + 0.25, 0.5)
     ids = list(range(1, n_lanes + 1))
@@ -31,7 +32,7 @@ def road(n_lanes: int = 2, length: float = 400.0, with_light: bool = False) -> R
                          turn=TurnKind.STRAIGHT, light_group=7, intersection=1)
         lanes[1]["successors"] = (50,)
         rbs[200] = Roadblock(200, (50,), is_connector=True, intersection=1)
-        programs = {1: LightProgram(1, ((7,), (8,)), (10.0, 30.0))}
+        programs = {1: LightProgram(1, ((7,), (8,)), (10.0, 30.0), offset_s=light_offset_s)}
     return RoadMap("test", {k: Lane(**v) for k, v in lanes.items()}, rbs, light_programs=programs)
 
 
@@ -65,17 +66,25 @@ def test_follows_and_stops_behind_a_stopped_car():
 
 
 def test_stops_at_red_and_goes_at_green():
-    m = road(1, length=120.0, with_light=True)
-    t = np.arange(250) * 0.1
-    lights = m.light_states(t)
-    log = simulate(m, [ego(route=[100, 200], lane=1, s=20.0, speed=10.0)], [], [], 250, lights,
+    # the cycle starts 35 s in: red for the ego's group until t = 15 s, then green. Driving on at
+    # 10 m/s the ego would reach the stop line (lane end, x = 120) at ~9.6 s, during the red.
+    m = road(1, length=120.0, with_light=True, light_offset_s=35.0)
+    n = 200
+    lights = m.light_states(np.arange(n) * 0.1)
+    log = simulate(m, [ego(route=[100, 200], lane=1, s=20.0, speed=10.0)], [], [], n, lights,
                    np.random.default_rng(0))
-    x = log.ego[:, 0]
-    green = lights[:, 0] == LightState.GREEN
-    # never beyond the stop line (lane end at x = 120) while red unless it entered on green/yellow
-    entered = np.argmax(x + 4.049 > 120.0)
+    front = log.ego[:, StateIdx.X] + 4.049  # rear axle -> front bumper
+    v = log.ego[:, StateIdx.VX]
+    green_on = int(np.argmax(lights[:, 0] == LightState.GREEN))
+    assert green_on == 150 and (lights[:green_on, 0] == LightState.RED).all()
+    # it stops at the red: never past the stop line, standing still just before it when green comes
+    assert front[:green_on].max() <= 120.0
+    assert v[green_on - 10:green_on].max() < 0.2 and front[green_on] > 112.0
+    # and goes at the green: across the line within 4 s, then on through the junction
+    entered = int(np.argmax(front > 120.0))
+    assert green_on < entered < green_on + 40
     assert lights[entered - 1, 0] != LightState.RED
-    assert green[entered:].any()
+    assert front[-1] > 130.0 and v[-1] > 5.0
 
 
 def test_mandatory_lane_change_is_smooth():

@@ -10,6 +10,7 @@ from sah_cli.scenario import splits as splits_mod
 from sah_cli.scenario.io import load_scenario
 from sah_cli.scenario.recipes import generate
 from sah_cli.scenario.recipes.common import expert_problems
+from sah_cli.scenario.scenario import HISTORY_STEPS
 from sah_cli.scenario.splits import SPLITS, ensure_split, load_split, split_spec
 from sah_cli.types import AgentType, DENSITY_TYPES, LONG_TAIL_TYPES, NUPLAN_TYPES, OBSTACLE_TYPES, SahError, StateIdx
 
@@ -146,10 +147,21 @@ def test_route_follows_the_expert(small_val14):
         lanes = [x for x in sc.meta["ego_lanes"] if x in sc.map.lanes]
         rbs = {sc.map.lanes[x].roadblock for x in lanes}
         assert rbs <= set(sc.route) | {sc.map.lanes[lanes[0]].roadblock}, sc.id
-        s, lat = project_points(sc.expert_reference[:, :2], np.concatenate(
-            [[0], np.cumsum(np.linalg.norm(np.diff(sc.expert_reference[:, :2], axis=0), axis=1))]),
-            sc.goal[None, :2])
-        assert abs(lat[0]) < 1.0
+
+        def roadblocks_at(xy, sc=sc):
+            return {sc.map.lanes[x].roadblock for x in sc.map.lanes_containing(xy)}
+
+        # geometrically: every expert pose from t = 0 on lies in a lane of the route, which it
+        # visits in order (starting in route[0]; a pose may also touch overlapping junction lanes)
+        i = 0
+        for k in range(HISTORY_STEPS, sc.num_steps):
+            here = roadblocks_at(sc.ego[k, :2])
+            while i + 1 < len(sc.route) and sc.route[i + 1] in here:
+                i += 1
+            assert sc.route[i] in here, (sc.id, k, sc.route[i], here)
+        # the goal lies in the route roadblock the expert ends in, and the goal lanes are its lanes
+        assert sc.route[i] in roadblocks_at(sc.goal[:2]), sc.id
+        assert set(sc.goal_lanes) == set(sc.map.roadblocks[sc.route[i]].lanes), sc.id
 
 
 @pytest.mark.slow

@@ -66,11 +66,32 @@ def test_loop_gives_the_planner_only_the_present(small_val14):
 
 
 def test_long_tail_run_stops_at_the_goal(small_interplan):
-    sc = small_interplan[5]  # low_traffic_density: the expert reaches the goal lane
-    run, _ = run_scenario(sc, LogReplayPlanner(sc), build_observation("interplan"), build_controller("two_stage"))
-    assert run.num_steps <= sc.num_steps - HISTORY_STEPS
-    if run.ended_early:
-        assert run.num_steps < sc.num_steps - HISTORY_STEPS
+    from sah_cli.geometry import project_points
+
+    sc = small_interplan[5]  # low_traffic_density: its goal lies beyond the end of the expert's log
+    assert sc.early_stop
+    full_len = sc.num_steps - HISTORY_STEPS  # ego states of a full-duration run
+    # put the goal where the expert is at t = 6 s (driving at ~11 m/s): log replay passes it mid-run
+    k_goal = 60
+    assert sc.ego[HISTORY_STEPS + k_goal, StateIdx.VX] > 5.0
+    moved = dataclasses.replace(sc, goal=sc.ego[HISTORY_STEPS + k_goal, :3].copy())
+
+    def simulate(s):
+        return run_scenario(s, LogReplayPlanner(s), build_observation("interplan"), build_controller("two_stage"))
+
+    run, info = simulate(moved)
+    assert run.ended_early
+    assert abs((run.num_steps - 1) - k_goal) <= 5 and info.planner_calls == run.num_steps - 1
+    assert run.agents.num_steps == run.num_steps == len(run.light_states)
+    # it stops at the first state whose projection on the reference passes the goal's (less 0.1 m)
+    ref = sc.expert_reference[:, :2]
+    s_ref = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))])
+    s_ego = project_points(ref, s_ref, run.ego[:, :2])[0]
+    s_goal = project_points(ref, s_ref, moved.goal[None, :2])[0][0]
+    assert s_ego[-1] >= s_goal - 0.1 and (s_ego[:-1] < s_goal - 0.1).all()
+    # the same goal does not end a run without early stop (the regular types): it runs to the end
+    run, _ = simulate(dataclasses.replace(moved, early_stop=False))
+    assert not run.ended_early and run.num_steps == full_len
 
 
 class _Broken:
