@@ -52,6 +52,26 @@ def test_bad_inputs_are_one_line_errors(capsys):
     assert "key=value" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("args", [
+    ["scenarios", "--split", "interplan", "--render", "{file}"],
+    ["scenarios", "--split", "interplan", "--render", "{file}/png"],
+    ["simulate", "--split", "val14", "split.per_type=1", "split.limit=1", "--out", "{file}"],
+    ["simulate", "--split", "val14", "split.per_type=1", "split.limit=1", "--out", "{file}/sub/run"],
+    ["train", "--out", "{file}"],
+], ids=["render-file", "render-under-file", "out-file", "out-under-file", "train-out-file"])
+def test_out_folder_that_is_a_file_is_a_one_line_error(args, tmp_path, monkeypatch, capsys):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    monkeypatch.setenv("SAH_CACHE_DIR", str(cache))
+    file = tmp_path / "taken"
+    file.write_text("not a folder")
+    assert main([a.format(file=file) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --") and err.count("\n") == 1 and f"{file} is a file, not a folder" in err
+    # rejected before any work: nothing generated, the file untouched
+    assert list(cache.iterdir()) == [] and file.read_text() == "not a folder"
+
+
 def test_scenarios_csv_and_render(small_val14, cache_dir, tmp_path, monkeypatch):
     monkeypatch.setenv("SAH_CACHE_DIR", str(cache_dir))
     buf = io.StringIO()

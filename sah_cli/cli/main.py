@@ -8,6 +8,7 @@ Errors caused by input print one line and exit 2; there are no tracebacks for ba
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 from collections.abc import Callable
@@ -56,7 +57,9 @@ def compose(config_name: str, overrides: list[str]):
         found = re.search(r"Could not find '([^'/]+)/", str(exc))
         group = found.group(1) if found else ""
         options = sorted(p.stem for p in (conf_dir() / group).glob("*.yaml")) if group else []
-        bad = next((ov.split("=", 1)[1] for ov in overrides if ov.split("=", 1)[0].lstrip("+") == group), "?")
+        # the last override of the group is the one Hydra used
+        bad = next((ov.split("=", 1)[1] for ov in reversed(overrides) if ov.split("=", 1)[0].lstrip("+") == group),
+                   "?")
         if options:
             raise SahError(f"unknown {group} '{bad}'; valid: {', '.join(options)}") from None
         raise SahError(str(exc).splitlines()[0]) from None
@@ -105,6 +108,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def check_out_dir(path, flag: str = "--out") -> None:
+    """Reject an output folder that cannot become one, before any work is done: a path that
+    exists and is not a folder, a path under a file, or one under a folder this user cannot write
+    in. ``None`` (not given) passes."""
+    if path is None or str(path) == "":
+        return
+    p = Path(path)
+    if os.path.lexists(p) and not p.is_dir():
+        raise SahError(f"{flag} {p} is a file, not a folder" if p.is_file()
+                       else f"{flag} {p} exists and is not a folder")
+    for parent in (p, *p.parents):  # the nearest existing ancestor (p itself when it exists)
+        if os.path.lexists(parent):
+            if not parent.is_dir():
+                raise SahError(f"{flag} {p}: {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise SahError(f"{flag} {p}: cannot write in {parent}")
+            return
+
+
 def _run_scenarios(args) -> int:
     from sah_cli.cli.scenarios import run_scenarios
 
@@ -119,6 +141,7 @@ def _run_scenarios(args) -> int:
     if args.render is not None:
         overrides.append(f"render={args.render.resolve()}")
     cfg = compose("scenarios", overrides)
+    check_out_dir(cfg.get("render"), "--render")
     return run_scenarios(cfg)
 
 
@@ -131,6 +154,7 @@ def _run_simulate(args) -> int:
     out = args.out if args.out is not None else default_out("simulate")
     overrides.append(f"+out={Path(out).resolve()}")
     cfg = compose("simulate", overrides)
+    check_out_dir(cfg.get("out"))
     return run_simulate(cfg)
 
 
@@ -143,6 +167,7 @@ def _run_train(args) -> int:
     if args.dry_run:
         overrides.append("dry_run=true")
     cfg = compose("train", overrides)
+    check_out_dir(cfg.get("out"))
     return run_train(cfg)
 
 
