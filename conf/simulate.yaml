@@ -3,7 +3,8 @@ defaults:
   - split: interplan
   - planner: idm
   - observation: auto
-  - controller: two_stage
+  - controller: auto
+  - model: d16
   - worker: process
   - _self_
 

@@ -26,19 +26,33 @@ def _validate(cfg: DictConfig) -> None:
         raise SahError(f"worker.workers must be >= 1, got {cfg.worker.workers}")
 
 
+def controller_name(cfg: DictConfig) -> str:
+    """The controller of the run: ``auto`` is the planner's own (SAH-Drive: command_replay)."""
+    from sah_cli.planners.registry import default_controller
+    from sah_cli.sim.controllers import CONTROLLERS
+
+    name = cfg.controller.name
+    if name == "auto":
+        name = default_controller(OmegaConf.to_container(cfg.planner, resolve=True))
+    if name not in CONTROLLERS:
+        raise SahError(f"unknown controller '{name}'; valid: auto, {', '.join(CONTROLLERS)}")
+    return name
+
+
 def build_tasks(cfg: DictConfig, rows: list[dict], cache: Path) -> list:
     from sah_cli.experiments.runner import Task, config_hash
     from sah_cli.scenario.splits import cache_file
 
     planner = OmegaConf.to_container(cfg.planner, resolve=True)
     observation = OmegaConf.to_container(cfg.observation, resolve=True)
-    key = {"planner": planner, "observation": observation, "controller": cfg.controller.name,
+    controller = controller_name(cfg)
+    key = {"planner": planner, "observation": observation, "controller": controller,
            "max_steps": cfg.max_steps, "seed": cfg.seed, "logs": bool(cfg.logs), "viz": bool(cfg.viz)}
     out = Path(cfg.out)
     # the scenario's content digest is part of the key: a row simulated on a scenario that has
     # since been regenerated differently (another generator version) is not reused on resume
     return [Task(scenario_id=r["id"], scenario_type=r["type"], scenario_file=str(cache_file(cache, r["id"])),
-                 split=cfg.split.name, planner=planner, observation=observation, controller=cfg.controller.name,
+                 split=cfg.split.name, planner=planner, observation=observation, controller=controller,
                  config_hash=config_hash({**key, "scenario": r.get("digest")}),
                  logs_dir=str(out / "logs") if cfg.logs else None,
                  viz_dir=str(out / "viz") if cfg.viz else None,
@@ -56,6 +70,7 @@ def run_simulate(cfg: DictConfig) -> int:
 
     _validate(cfg)
     check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
+    controller = controller_name(cfg)
     real = cfg.split.name in REAL
     spec = None if real else split_spec(cfg.split.name, per_type=cfg.split.per_type)
     if spec is not None and spec.kind == "training":
@@ -72,7 +87,7 @@ def run_simulate(cfg: DictConfig) -> int:
     log.addHandler(handler)
     log.setLevel(logging.INFO)
     log.info("split=%s planner=%s observation=%s controller=%s worker=%s", split_name, cfg.planner.name,
-             cfg.observation.name, cfg.controller.name, cfg.worker.name)
+             cfg.observation.name, controller, cfg.worker.name)
 
     err = Console(stderr=True)
     cache = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir()
@@ -94,7 +109,7 @@ def run_simulate(cfg: DictConfig) -> int:
     # a log folder that cannot be read is a failed row of its own (the other logs still run)
     unread = [{**{c: float("nan") for c in columns}, "scenario_id": f"{split_name}/{Path(folder).name}",
                "scenario_type": split_name, "split": split_name, "town": "", "planner": cfg.planner.name,
-               "observation": cfg.observation.name, "controller": cfg.controller.name, "status": "failed",
+               "observation": cfg.observation.name, "controller": controller, "status": "failed",
                "error": msg, "planner_calls": 0, "steps": 0} for folder, msg in load_errors]
     if not tasks and not unread:
         raise SahError(f"split {split_name}: no scenarios to simulate")
@@ -110,6 +125,11 @@ def run_simulate(cfg: DictConfig) -> int:
                     log.warning("%s failed: %s", row["scenario_id"], row["error"])
                 else:
                     log.info("%s score %.1f", row["scenario_id"], row["score"])
+                fallbacks = row.get("rule_fallbacks")
+                if fallbacks == fallbacks and fallbacks:  # not nan, not 0
+                    log.warning("%s: %d learning step(s) had no usable diffusion proposal (%s non-finite samples "
+                                "dropped); the rule trajectory was used", row["scenario_id"], int(fallbacks),
+                                row.get("dropped_samples"))
             bar.update(job, completed=done, total=total,
                        score=f"{sum(scores) / len(scores):.1f}" if scores else "-")
 

@@ -30,7 +30,8 @@ ROW_DIR = "rows"
 BASE_COLUMNS = ("scenario_id", "scenario_type", "split", "town", "planner", "observation", "controller",
                 "score", "status", "error")
 TIMING_COLUMNS = ("planner_ms_mean", "planner_ms_median", "planner_ms_max", "planner_calls",
-                  "sim_overhead_ms", "learning_rate", "steps", "ended_early", "wall_s")
+                  "sim_overhead_ms", "learning_activation", "learning_steps", "dropped_samples", "rule_fallbacks",
+                  "steps", "ended_early", "wall_s")
 
 
 @dataclass(frozen=True)
@@ -130,9 +131,13 @@ def simulate_task(task: Task) -> dict:
         error="", planner_ms_mean=float(ms.mean()), planner_ms_median=float(np.median(ms)),
         planner_ms_max=float(ms.max()), planner_calls=info.planner_calls,
         sim_overhead_ms=float(np.median(info.overhead_ms)) if info.overhead_ms else float("nan"),
-        learning_rate=info.mode_fraction("learning"), steps=run.num_steps - 1, ended_early=bool(run.ended_early),
-        wall_s=time.perf_counter() - t0,
+        learning_activation=info.mode_fraction("learning"), steps=run.num_steps - 1,
+        ended_early=bool(run.ended_early), wall_s=time.perf_counter() - t0,
     )
+    stats = getattr(planner, "stats", None)  # SAH-Drive's counters; nan for planners without them
+    if stats is not None:
+        row.update(learning_steps=stats.learning_steps, dropped_samples=stats.dropped_samples,
+                   rule_fallbacks=stats.rule_fallbacks)
     return row
 
 

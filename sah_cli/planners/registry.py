@@ -9,11 +9,19 @@ from sah_cli.scenario.scenario import Scenario
 from sah_cli.types import SahError
 
 #: Planners and what they are; the ones not built yet raise "not implemented yet".
-PLANNERS = ("log_replay", "idm", "pdm_closed", "sah_drive", "diffusion_es")
+#: SAH-Drive and its ablations (conf/planner/sah_*.yaml compose sah_drive.yaml).
+SAH_VARIANTS = ("sah_drive", "sah_rule_only", "sah_learning_only", "sah_score_rule", "sah_scenario_rule",
+                "sah_neuron_only")
+PLANNERS = ("log_replay", "idm", "pdm_closed", *SAH_VARIANTS, "diffusion_es")
 PENDING = {
-    "sah_drive": "the SAH-Drive hybrid planner issue",
     "diffusion_es": "the Diffusion-ES baseline issue",
 }
+
+
+def default_controller(cfg: dict) -> str:
+    """The controller ``controller=auto`` gives this planner: its config's ``controller`` key
+    (SAH-Drive: command_replay, as SAH's scripts run it), else nuPlan's two_stage."""
+    return str(cfg.get("controller") or "two_stage")
 
 
 def _fields(cls, cfg: dict, planner: str) -> dict:
@@ -84,6 +92,10 @@ def build_planner(cfg: dict, scenario: Scenario | None):
             except ImportError:
                 raise SahError("planner pdm_closed: not implemented yet (comes with the PDM-Closed issue)") from None
             return build_pdm_planner(cfg)
+        if name in SAH_VARIANTS:
+            from sah_cli.planners.hybrid.planner import build_sah_planner
+
+            return build_sah_planner(cfg)
     except (TypeError, ValueError) as exc:
         raise SahError(f"planner {name}: {exc}") from None
     raise AssertionError(name)

@@ -55,18 +55,34 @@ class TwoStageController:
 
     As nuPlan's ``TwoStageController``: the reference speed is the fitted speed ``horizon`` steps
     ahead and the reference curvatures the next ``horizon`` fitted ones, both from the poses only.
+
+    nuPlan's trajectories are indexed by time: when the planner hands back the same trajectory
+    object again (no replan, as SAH-Drive between its 2 Hz replans), it is tracked from the time
+    elapsed since it was first returned, not from its first row.
     """
 
     params: LQRParameters = DEFAULT_LQR
     model: KinematicBicycle = field(default_factory=KinematicBicycle)
     name: str = "two_stage"
+    _trajectory: Trajectory | None = field(default=None, init=False, repr=False)
+    _elapsed: float = field(default=0.0, init=False, repr=False)
 
     def reset(self, initial_state: np.ndarray) -> None:
-        pass  # stateless: every step re-fits the reference from the current trajectory
+        self._trajectory, self._elapsed = None, 0.0
 
     def step(self, state: np.ndarray, trajectory: Trajectory, dt: float) -> np.ndarray:
         state = np.asarray(state, dtype=np.float64).reshape(1, EGO_STATE_DIM)
+        if trajectory is self._trajectory:
+            self._elapsed += dt
+        else:
+            self._trajectory, self._elapsed = trajectory, 0.0
         poses = resample_poses(trajectory.states[:, :3], trajectory.dt, self.params.dt)
+        if self._elapsed > 0.0:
+            skip = int(round(self._elapsed / self.params.dt))
+            if skip >= len(poses) - 1:
+                raise ValueError(f"two_stage controller: trajectory reused for {self._elapsed:.1f} s but it spans "
+                                 f"only {trajectory.horizon_s:.1f} s")
+            poses = poses[skip:]
         if len(poses) < 2:
             raise ValueError(f"two_stage controller: the trajectory spans {trajectory.horizon_s:.3f} s, "
                              f"less than one tracker step ({self.params.dt} s)")

@@ -48,6 +48,7 @@ class RunInfo:
     overhead_ms: list[float] = field(default_factory=list)
     modes: list[str | None] = field(default_factory=list)
     trajectories: list[Trajectory] = field(default_factory=list)  # kept only when asked (logs)
+    frames: list[dict] = field(default_factory=list)  # the planner's per-call trace (``frame_record``), if any
 
     @property
     def planner_calls(self) -> int:
@@ -114,6 +115,7 @@ def run_scenario(scenario: Scenario, planner: Planner, observation, controller, 
     ego_states = [state.copy()]
     frames: list[AgentFrame] = [observation.observe()]
     info = RunInfo()
+    record = getattr(planner, "frame_record", None)  # optional: what the planner did at each call
     ended_early = False
     for k in range(n_iter):
         t_start = time.perf_counter()
@@ -138,6 +140,8 @@ def run_scenario(scenario: Scenario, planner: Planner, observation, controller, 
                                f"at step {k}")
         info.planner_ms.append((t1 - t0) * 1e3)
         info.modes.append(traj.mode)
+        if record is not None:
+            info.frames.append({**record(), "wall_ms": (t1 - t0) * 1e3})
         if keep_trajectories:
             info.trajectories.append(traj)
         if on_step is not None:

@@ -291,7 +291,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
     if is_dataclass(hint):
         _check(isinstance(value, Mapping), where, f"must be a mapping, got {value!r}")
-        return _build(hint, value, where)
+        return build_dataclass(hint, value, where)
     if hint is bool:
         _check(isinstance(value, bool), where, f"must be true or false, got {value!r}")
         return value
@@ -308,7 +308,9 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise SahError(f"{where}: unsupported type {hint}")  # pragma: no cover - a programming error
 
 
-def _build(cls: type, data: Mapping, where: str):
+def build_dataclass(cls: type, data: Mapping, where: str):
+    """An instance of the (nested, frozen) dataclass ``cls`` from a plain mapping: unknown keys and
+    values of the wrong type raise SahError naming ``where.key``; missing keys keep the defaults."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - names)
@@ -348,7 +350,7 @@ def scorer_config_from_dict(data: Mapping | str | None, where: str = "scorer") -
     kind = data.get("kind", "pdm")
     classes = {"pdm": PDMScorerConfig, "sah": SAHScorerConfig}
     _check(kind in classes, f"{where}.kind", f"must be one of {', '.join(classes)}, got {kind!r}")
-    cfg = _build(classes[kind], data, where)
+    cfg = build_dataclass(classes[kind], data, where)
     cfg.validate(where)
     return cfg
 
@@ -358,7 +360,7 @@ def planner_config_from_dict(data: Mapping, where: str = "planner") -> PDMClosed
     _check(isinstance(data, Mapping), where, f"must be a mapping, got {type(data).__name__}")
     data = dict(data)
     scorer = scorer_config_from_dict(data.pop("scorer", None), f"{where}.scorer")
-    cfg = _build(PDMClosedConfig, data, where)
+    cfg = build_dataclass(PDMClosedConfig, data, where)
     cfg = PDMClosedConfig(**{f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name != "scorer"}, scorer=scorer)
     cfg.validate(where)
     return cfg

@@ -35,7 +35,7 @@ from sah_cli.planners.pdm.proposals import (IDMRollout, lead_candidates, proposa
                                             unroll_idm)
 from sah_cli.planners.pdm.sah_scorer import SAHScorer
 from sah_cli.planners.pdm.scorer import PDMScorer, ScoreResult, ScoringContext
-from sah_cli.sim.lqr import simulate_proposals
+from sah_cli.sim.lqr import simulate_proposals_with_commands
 from sah_cli.sim.types import PACIFICA, PlannerInitialization, PlannerInput, Trajectory, VehicleParameters
 from sah_cli.types import EGO_STATE_DIM, SahError, StateIdx
 
@@ -56,6 +56,7 @@ class RuleStep:
         states: ``[P, proposal_steps + 1, S]`` simulated states.
         scores: the scorer's result.
         speed_limit: the starting lane's speed limit [m/s].
+        commands: ``[P, proposal_steps, 2]`` the tracker's (acceleration, steering rate) commands.
     """
 
     context: ScoringContext
@@ -64,6 +65,7 @@ class RuleStep:
     states: np.ndarray
     scores: ScoreResult
     speed_limit: float
+    commands: np.ndarray | None = None
 
     @property
     def best(self) -> int:
@@ -197,7 +199,7 @@ class PDMClosedPlanner:
                              cfg.proposals.output_steps, dt, cfg.forecast.sample_every, cfg.idm, params)
         proposals = rollout.poses[:, : cfg.proposals.proposal_steps + 1]
         # 4. simulation
-        states = simulate_proposals(ego, proposals, dt)
+        states, commands = simulate_proposals_with_commands(ego, proposals, dt)
         # 5. scoring
         ctx = ScoringContext(
             ego_state=ego, forecast=forecast, drivable=drivable, centerline=self._paths[0],
@@ -205,7 +207,7 @@ class PDMClosedPlanner:
             lead_object=rollout.lead_object, progress_window=(s0[0] - PROGRESS_BEHIND, s0[0] + PROGRESS_AHEAD),
             dt=dt, vehicle=params)
         scores = self.scorer.score(states, ctx)
-        return RuleStep(ctx, rollout, proposals, states, scores, speed_limit)
+        return RuleStep(ctx, rollout, proposals, states, scores, speed_limit, commands)
 
 
 def _plain(cfg) -> dict:

@@ -211,12 +211,20 @@ def _segment_distance(points: Array, a: Array, b: Array) -> Array:
 
 @dataclass(frozen=True, eq=False)
 class IDMRollout:
-    """Unrolled proposals: progress and speed ``[P, K + 1]``, poses ``[P, K + 1, 3]``."""
+    """Unrolled proposals: progress and speed ``[P, K + 1]``, poses ``[P, K + 1, 3]``.
+
+    ``agents_ahead`` and ``red_light_ahead`` are what SAH-Drive's decision reads from its rule step
+    (sah_drive_facts.md 1.3): the largest number of agents (vehicles, pedestrians, bicycles) in a
+    proposal's corridor ahead of its progress, over all proposals and lead-update steps; and
+    whether, for some proposal at some lead-update step, the nearest object ahead is a red light.
+    """
 
     progress: np.ndarray
     speed: np.ndarray
     poses: np.ndarray
     lead_object: int | None  # nearest agent ahead of the centerline proposals at the second step
+    agents_ahead: int = 0
+    red_light_ahead: bool = False
 
 
 def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, targets: Array,
@@ -249,6 +257,9 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
     c_gap = np.ascontiguousarray((cands.gap_start[path_of] - params.front_length).transpose(1, 0, 2))
     c_speed = np.ascontiguousarray((cands.speed * cands.is_agent)[path_of].transpose(1, 0, 2))  # 0: static
     c_yaw = np.ascontiguousarray(cands.yaw[path_of].transpose(1, 0, 2))
+    c_agent = np.ascontiguousarray(cands.is_agent[path_of].transpose(1, 0, 2))
+    c_red = np.ascontiguousarray(((cands.obj < 0) & (cands.obj != _NO_OBJECT))[path_of].transpose(1, 0, 2))
+    agents_ahead, red_ahead = 0, False
     prog = np.empty((num_steps + 1, n_p))
     speed = np.empty((num_steps + 1, n_p))
     prog[0] = s0[path_of]
@@ -276,6 +287,8 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
             heading = np.interp(np.minimum(np.maximum(s, 1e-5), path_len) + base, s_table, h_table)
             lead_x = np.where(has, s + g, end_x)
             lead_v = np.where(has, c_speed[j, rows, c] * np.cos(c_yaw[j, rows, c] - heading), 0.0)
+            agents_ahead = max(agents_ahead, int((np.isfinite(gap) & c_agent[j]).sum(axis=1).max(initial=0)))
+            red_ahead = red_ahead or bool((has & c_red[j, rows, c]).any())
             if k == 2:
                 lead_object = _nearest_agent(gap[on_centre], cands.obj[0, j], cands.is_agent[0, j])
         elif k == 1:  # PDM's step-1 quirk: the lead state is still all zeros
@@ -291,7 +304,7 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
         idx = np.flatnonzero(path_of == i)
         if len(idx):
             poses[idx] = paths[i].interpolate(prog[idx])
-    return IDMRollout(prog, speed, poses, lead_object)
+    return IDMRollout(prog, speed, poses, lead_object, agents_ahead, red_ahead)
 
 
 def _nearest_agent(gap: Array, obj: np.ndarray, is_agent: np.ndarray) -> int | None:
