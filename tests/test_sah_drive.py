@@ -312,3 +312,27 @@ def test_a_schedule_longer_than_the_trajectory_is_rejected():
                                       ("replan_every", "diffusion_every_rule", "diffusion_every_learning")])
     with pytest.raises(SahError, match="holds only 40 commands"):
         sah_config_from_dict(cfg)
+
+
+def test_trace_is_written_to_the_simulation_log_and_read_back(small_interplan, tmp_path):
+    from sah_cli.metrics import evaluate
+    from sah_cli.sim.simlog import read_sim_log, write_sim_log
+
+    sc = small_interplan[0]
+    cfg = planner_dict("sah_drive")
+    run, info = run_scenario(sc, build_planner(cfg, sc), build_observation("interplan"),
+                             build_controller("command_replay"), max_steps=12, keep_trajectories=True)
+    path = tmp_path / "run.mcap"
+    write_sim_log(path, sc, run, info, planner="sah_drive", observation="interplan",
+                  metrics=evaluate(sc, run, benchmark="interplan"))
+    log = read_sim_log(path)
+    assert len(log.frames) == len(info.frames) == 12
+    for got, want in zip(log.frames, info.frames):
+        assert set(got) == set(want)
+        for key, value in want.items():
+            if isinstance(value, float) and math.isnan(value):
+                assert math.isnan(got[key])
+            else:
+                assert got[key] == value, key
+    assert log.frames[0]["learning_step"] and log.frames[0]["n_proposals"] == 256
+    assert log.proposals[0] is not None and len(log.proposals[0]) >= 15  # the 15 PDM + the best diffusion ones

@@ -28,8 +28,10 @@ Channels (topic: schema name, how many messages):
 - ``/sah/agents`` (``sah.AgentStates``, 1 per step): ids and ``[x, y, yaw, vx, vy]`` of the
   agents valid at the step;
 - ``/sah/lights`` (``sah.LightStates``, 1 per step): light group ids and states;
-- ``/sah/planner`` (``sah.PlannerStep``, 1 per planner call): mode, planner time [ms] and the
-  chosen trajectory's ``[x, y, yaw]`` rows (``null`` when not kept).
+- ``/sah/planner`` (``sah.PlannerStep``, 1 per planner call): mode, planner time [ms], the
+  chosen trajectory's ``[x, y, yaw]`` rows (``null`` when not kept) and the planner's per-call
+  trace (``RunInfo.frames``: SAH-Drive's steps, scores, weights, N and counters; ``null`` for
+  planners without one).
 
 The ``/sah/*`` channels carry the exact values (Python's float repr round-trips, so the arrays
 read back bit-identical); the Foxglove channels are for viewing and are rounded to 1 mm (the
@@ -330,6 +332,9 @@ _SAH_PLANNER = _sah_schema("sah.PlannerStep", "One planner call", {
     "trajectory": {"type": ["array", "null"], "items": {"type": "array", "items": _FLOATISH},
                    "description": "[x, y, yaw] rows of the chosen trajectory (null when not kept)"},
     "num_proposals": _INT,
+    "trace": {"type": ["object", "null"],
+              "description": "what the planner did at this call (SAH-Drive: steps run, P, D, w_r, w_c, N, "
+                             "counters, fusion weight; non-finite numbers as strings), null when it reports nothing"},
 }, ["step", "t", "mode", "planner_ms", "trajectory"])
 
 SCENE_UPDATE_SCHEMA = _fx_scene_update()
@@ -549,6 +554,7 @@ def _write_records(f: BinaryIO, scenario: Scenario, run: SimRun, info, planner: 
     T = run.num_steps
     calls = len(info.planner_ms)
     trajs = list(info.trajectories)
+    frames = list(getattr(info, "frames", []) or [])
     modes = [None if m is None else str(m) for m in info.modes]
     groups = [int(g) for g in scenario.light_groups]
     if len(groups) != run.light_states.shape[1]:
@@ -642,7 +648,7 @@ def _write_records(f: BinaryIO, scenario: Scenario, run: SimRun, info, planner: 
                 "step": k, "t": t, "mode": modes[k], "planner_ms": float(info.planner_ms[k]),
                 "dt": None if tr is None else float(tr.dt),
                 "trajectory": None if poses is None else [[_enc_float(v) for v in row] for row in poses],
-                "num_proposals": n_props})
+                "num_proposals": n_props, "trace": _jsonable(frames[k]) if k < len(frames) else None})
             if poses is not None:
                 put(T_PLAN, ns, _scene([_entity(ns, "plan", metadata=[("mode", modes[k] or "none")],
                                                 lines=[_line(poses[:, :2], plan_colour, 0.25, z=0.05)])]))
@@ -722,6 +728,7 @@ class SimLog:
         proposals: per planner call, ``[P, K', 2]`` proposal x, y (1 mm) or None.
         modes: per planner call, the planner's mode (or None).
         planner_ms: per planner call, its wall time [ms].
+        frames: per planner call, the planner's trace dict (empty when the planner reports none).
     """
 
     path: Path
@@ -734,6 +741,7 @@ class SimLog:
     proposals: list
     modes: list
     planner_ms: list
+    frames: list = ()
 
     @property
     def dt(self) -> float:
@@ -855,6 +863,10 @@ def read_sim_log(path: Path) -> SimLog:
                 raise TypeError(f"mode must be a string or null, got {type(d['mode']).__name__}")
             modes.append(d["mode"])
         planner_ms = [_dec_float(d["planner_ms"]) for d in planner_docs]
+        traces = [d.get("trace") for d in planner_docs]
+        if any(t is not None and not isinstance(t, dict) for t in traces):
+            raise TypeError("trace must be an object or null")
+        frames = [_unjson(t) for t in traces] if traces and all(t is not None for t in traces) else []
         trajectories = []
         if meta.get("trajectories_kept"):
             for d in planner_docs:
@@ -877,7 +889,7 @@ def read_sim_log(path: Path) -> SimLog:
     metadata["metrics"] = None if metadata.get("metrics") is None else _unjson(metadata["metrics"])
     return SimLog(path=path, metadata=metadata, ego=_frozen(ego), agents=agents, light_groups=_frozen(groups),
                   light_states=_frozen(lights), trajectories=trajectories, proposals=proposals, modes=modes,
-                  planner_ms=planner_ms)
+                  planner_ms=planner_ms, frames=frames)
 
 
 # ============================================================================ collisions and render
