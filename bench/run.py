@@ -1,4 +1,4 @@
-"""`make bench`: measure the budgets of DESIGN.md section 5 that exist so far.
+"""`make bench`: measure the budgets of DESIGN.md section 5 (SAH-Drive's in :mod:`bench.sah_bench`).
 
 Writes ``outputs/bench/bench.json`` and prints a table. Each figure is a median (or a single wall
 time where noted) measured in this run, on this machine.
@@ -112,6 +112,9 @@ def main() -> None:
         results.update(bench_simulation(Path(tmp)))
         results.update(bench_render(Path(tmp)))
         results.update(bench_simulate_cli(Path(tmp)))
+        from bench.sah_bench import bench_sah
+
+        results.update(bench_sah(Path(tmp)))
     try:
         from sah_cli.planners.pdm.bench import bench_pdm
     except ImportError:

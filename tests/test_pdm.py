@@ -150,6 +150,44 @@ def test_idm_stops_behind_a_stopped_lead_and_the_step_one_quirk_is_optional():
     assert fixed.speed[4, 1] == pytest.approx(10.0, abs=0.01)
 
 
+def test_agents_ahead_and_red_light_for_the_sah_decision():
+    """SAH-Drive reads from the rule step: the most agents in one proposal's corridor ahead of its
+    progress over the lead-update steps, and whether a red light is ever the nearest object ahead."""
+    paths = proposal_paths(Path(ROAD.lanes[1].centerline), (-1.0, 1.0))
+    path_of, target = proposal_grid(3, target_speeds(10.0, IDMPolicyConfig()))
+    offsets = np.array([0.0, -1.0, 1.0])
+    s0 = np.full(3, 50.0)
+    cars = [{"x": 20.0, "y": 0.0}, {"x": 35.0, "y": 0.0}, {"x": -20.0, "y": 0.0}, {"x": 25.0, "y": 8.0}]
+    fc = build_forecast(frame(cars), np.zeros(EGO_STATE_DIM), ROAD, {}, frozenset(), 80, DT)
+    cands = lead_candidates(paths, offsets, s0, 80.0, fc, 41, PACIFICA.half_width)
+    roll = unroll_idm(paths, path_of, s0, 10.0, target, cands, 80, DT, 2, IDMPolicyConfig())
+    assert roll.agents_ahead == 2  # the two cars ahead in the lane; not the one behind, nor the far-off one
+    assert not roll.red_light_ahead
+    empty = build_forecast(AgentFrame.empty(), np.zeros(EGO_STATE_DIM), ROAD, {}, frozenset(), 80, DT)
+    roll = unroll_idm(paths, path_of, s0, 10.0, target, lead_candidates(paths, offsets, s0, 80.0, empty, 41,
+                                                                       PACIFICA.half_width),
+                      80, DT, 2, IDMPolicyConfig())
+    assert roll.agents_ahead == 0 and not roll.red_light_ahead
+    # a red connector 40 m ahead, no car before it: the nearest object ahead is the red light
+    from sah_cli.types import LightState
+
+    lanes = [straight_lane(10, 0, 50, 0.0, 1, successors=(11,)),
+             straight_lane(11, 50, 70, 0.0, 2, predecessors=(10,), successors=(12,), is_connector=True, light_group=7),
+             straight_lane(12, 70, 200, 0.0, 3, predecessors=(11,))]
+    rmap = RoadMap("test/red", {ln.id: ln for ln in lanes},
+                   {1: Roadblock(1, (10,)), 2: Roadblock(2, (11,)), 3: Roadblock(3, (12,))})
+    centre, _, _ = build_centerline(rmap, (1, 2, 3), 10)
+    paths = proposal_paths(centre, (-1.0, 1.0))
+    ego = np.zeros(EGO_STATE_DIM)
+    ego[S.X] = 10.0
+    s0 = np.full(3, 10.0)
+    for light, red in ((LightState.RED, True), (LightState.GREEN, False)):
+        fc = build_forecast(AgentFrame.empty(), ego, rmap, {7: light}, frozenset({10, 11, 12}), 80, DT)
+        cands = lead_candidates(paths, offsets, s0, 80.0, fc, 41, PACIFICA.half_width)
+        roll = unroll_idm(paths, path_of, s0, 10.0, target, cands, 80, DT, 2, IDMPolicyConfig())
+        assert roll.red_light_ahead is red and roll.agents_ahead == 0
+
+
 # ------------------------------------------------------------------------------------------ rollout
 def test_rollout_on_a_straight_line_matches_constant_speed_motion():
     path = Path(np.column_stack([np.linspace(0, 200, 201), np.zeros(201)]))

@@ -1,0 +1,120 @@
+"""SAH-Drive's runtime budgets (DESIGN.md section 5), measured in closed loop next to PDM-Closed.
+
+On the first ``per_type`` scenarios of every val14 and interplan type, in this process (torch with
+2 threads, as the 2-core budget), each scenario is simulated with PDM-Closed and with SAH-Drive.
+Reported per split: the slowest SAH-Drive call, its median call, the real-time factor (total
+planning time / simulated time), the same for PDM-Closed and the ratio SAH / PDM; and how close
+the diffusion sampling comes to the CPU's compute bound (the model's FLOPs per sample over the
+measured time, against the GFLOP/s of a large matrix product on the same threads).
+
+Run: ``.venv/bin/python -m bench.sah_bench`` (``make bench`` calls :func:`bench_sah`).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _planner(name: str, seed: int = 0) -> dict:
+    from omegaconf import OmegaConf
+
+    from sah_cli.cli.main import compose
+
+    cfg = compose("simulate", [f"planner={name}", f"seed={seed}"])
+    return OmegaConf.to_container(cfg.planner, resolve=True)
+
+
+def _run(sc, cfg: dict, obs: str):
+    from sah_cli.planners.registry import build_planner, default_controller
+    from sah_cli.sim.controllers import build_controller
+    from sah_cli.sim.loop import run_scenario
+    from sah_cli.sim.observations import build_observation
+
+    planner = build_planner(cfg, sc)
+    run, info = run_scenario(sc, planner, build_observation(obs), build_controller(default_controller(cfg)))
+    return run, info
+
+
+def denoiser_flops(feature_dim: int = 16, ffn: int = 1024, layers: int = 8, tokens: int = 21) -> float:
+    """Multiply-adds x 2 of one denoiser pass for one sample (the linear layers and attention)."""
+    d = feature_dim
+    per_token = layers * (4 * d * d + 2 * d * ffn) + 2 * d * d  # projections + FFN, + time/decoder MLPs
+    attention = layers * 2 * tokens * tokens * d
+    encoders = tokens * (3 * 7 * d + 3 * d * d + 3 * d * d + d * d)
+    return 2.0 * (tokens * per_token + attention + encoders)
+
+
+def matmul_gflops(threads: int = 2, n: int = 1024, reps: int = 5) -> float:
+    """GFLOP/s of a float32 ``n x n`` matrix product (the attainable compute rate)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t)
+    return 2.0 * n**3 / statistics.median(times) / 1e9
+
+
+def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) -> dict:
+    from sah_cli.planners.diffusion.checkpoint import load_checkpoint, propose
+    from sah_cli.scenario.splits import load_split, split_spec
+
+    torch.set_num_threads(threads)
+    out: dict = {"sah_bench_scenarios_per_type": per_type, "sah_bench_threads": threads}
+    pdm, sah = _planner("pdm_closed"), _planner("sah_drive")
+    for split, obs in (("val14", "nonreactive"), ("interplan", "interplan")):
+        t_sim = {"pdm": 0.0, "sah": 0.0}
+        plan_ms = {"pdm": [], "sah": []}
+        learning = []
+        for sc in load_split(split_spec(split), cache, per_type_limit=per_type, workers=2):
+            for key, cfg in (("pdm", pdm), ("sah", sah)):
+                run, info = _run(sc, cfg, obs)
+                t_sim[key] += (run.num_steps - 1) * run.dt
+                plan_ms[key].extend(info.planner_ms)
+                if key == "sah":
+                    learning.append(info.mode_fraction("learning"))
+        rtf = {k: sum(v) / 1e3 / t_sim[k] for k, v in plan_ms.items()}
+        calls = np.array(plan_ms["sah"])
+        out.update({
+            f"sah_{split}_slowest_call_ms": round(float(calls.max()), 1),
+            f"sah_{split}_replan_call_median_ms": round(float(np.median(calls[calls > 0.5])), 1),
+            f"sah_{split}_realtime_factor": round(rtf["sah"], 3),
+            f"pdm_closed_{split}_realtime_factor": round(rtf["pdm"], 3),
+            f"sah_over_pdm_{split}_planning_time_ratio": round(rtf["sah"] / rtf["pdm"], 2),
+            f"sah_{split}_learning_activation": round(float(np.mean(learning)), 3),
+        })
+    out["sah_budget_slowest_call_ms"] = 500.0
+    out["sah_budget_realtime_factor_val14"] = 0.5
+    out["sah_budget_realtime_factor_interplan"] = 0.8
+    # the compute bound of the sampling: achieved GFLOP/s of N = 256 x 5 DDIM steps vs a large matmul
+    model, meta = load_checkpoint("builtin:d16_mini.pt")
+    hist = np.zeros((21, 11))
+    hist[:, 0], hist[:, 3] = np.arange(21) * 1.0, 10.0
+    gen = torch.Generator().manual_seed(0)
+    propose(model, meta, hist, 256, generator=gen)
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        propose(model, meta, hist, 256, generator=gen)
+        times.append(time.perf_counter() - t)
+    achieved = denoiser_flops() * 256 * meta.sample_steps / statistics.median(times) / 1e9
+    peak = matmul_gflops(threads)
+    out.update({"diffusion_n256_sampling_gflops": round(achieved, 1), "matmul_1024_gflops": round(peak, 1),
+                "diffusion_fraction_of_matmul_rate": round(achieved / peak, 2)})
+    return out
+
+
+def main() -> None:
+    for k, v in bench_sah().items():
+        print(f"{k:<48} {v}")
+
+
+if __name__ == "__main__":
+    main()
