@@ -27,7 +27,6 @@ COMMANDS: dict[str, str] = {
     "scenarios": "list and render the scenarios of a split",
 }
 PENDING = {
-    "ablate": "the SAH-Drive planner",
     "study": "the SAH-Drive planner",
     "profile": "the SAH-Drive planner",
     "report": "the reports issue",
@@ -95,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         _parser().print_help()
         return 0
-    runner: dict[str, Callable] = {"scenarios": _run_scenarios, "simulate": _run_simulate, "train": _run_train}
+    runner: dict[str, Callable] = {"scenarios": _run_scenarios, "simulate": _run_simulate, "train": _run_train,
+                                   "ablate": _run_ablate}
     try:
         if args.command not in runner:
             raise SahError(f"sah {args.command}: not implemented yet (comes with {PENDING[args.command]})")
@@ -156,6 +156,19 @@ def _run_simulate(args) -> int:
     cfg = compose("simulate", overrides)
     check_out_dir(cfg.get("out"))
     return run_simulate(cfg)
+
+
+def _run_ablate(args) -> int:
+    from sah_cli.cli.ablate import compose_variants, run_ablate
+    from sah_cli.cli.simulate import default_out
+
+    overrides = list(args.overrides)
+    if args.split is not None:
+        overrides.insert(0, f"split={args.split}")
+    out = Path(args.out if args.out is not None else default_out("ablate")).resolve()
+    base, cfgs = compose_variants(overrides, out, compose)
+    check_out_dir(out)
+    return run_ablate(base, cfgs, out)
 
 
 def _run_train(args) -> int:
