@@ -31,7 +31,7 @@ def test_help_lists_all_subcommands():
     assert set(COMMANDS) == {"train", "simulate", "ablate", "study", "profile", "report", "scenarios"}
 
 
-@pytest.mark.parametrize("cmd", ["ablate", "study", "profile", "report"])
+@pytest.mark.parametrize("cmd", ["study", "profile", "report"])
 def test_pending_commands_exit_2(cmd, capsys):
     assert main([cmd, "seed=1", "--out", "/tmp/x"]) == 2
     err = capsys.readouterr().err
