@@ -20,7 +20,7 @@ def compose_variants(overrides: list[str], out: Path,
                      compose: Callable[[str, list[str]], DictConfig]) -> tuple[DictConfig, dict[str, DictConfig]]:
     """The composed ``conf/ablate.yaml`` and, per variant, the simulate config of its run
     (``planner=<variant>``, ``out=<out>/<variant>``); SahError for any bad input."""
-    from sah_cli.cli.simulate import _validate, controller_name
+    from sah_cli.cli.simulate import controller_name, validate_run_config
     from sah_cli.experiments.ablate import check_variants
     from sah_cli.planners.registry import check_planner
     from sah_cli.scenario.splits import REAL, split_spec
@@ -37,7 +37,7 @@ def compose_variants(overrides: list[str], out: Path,
     cfgs = {}
     for v in variants:
         cfg = compose("ablate", [*overrides, f"planner={v}", f"+out={out / v}"])
-        _validate(cfg)
+        validate_run_config(cfg)
         check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
         controller_name(cfg)
         cfgs[v] = cfg

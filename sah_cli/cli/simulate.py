@@ -15,7 +15,7 @@ def default_out(command: str) -> Path:
     return Path("outputs") / command / _dt.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
 
 
-def _validate(cfg: DictConfig) -> None:
+def validate_run_config(cfg: DictConfig) -> None:
     if cfg.max_steps is not None and int(cfg.max_steps) < 1:
         raise SahError(f"max_steps must be >= 1, got {cfg.max_steps}")
     if cfg.split.limit is not None and int(cfg.split.limit) < 1:
@@ -68,7 +68,7 @@ def run_simulate(cfg: DictConfig) -> int:
     from sah_cli.reports.tables import markdown_table, write_results, write_summary
     from sah_cli.scenario.splits import REAL, default_cache_dir, ensure_split, real_split_rows, select_rows, split_spec
 
-    _validate(cfg)
+    validate_run_config(cfg)
     check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
     controller = controller_name(cfg)
     real = cfg.split.name in REAL
