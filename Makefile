@@ -19,10 +19,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP) ## create .venv and install sah with its dev tools
 
-demo: $(STAMP) ## run the main job on the embedded benchmark (simulates the interplan split, renders one run per type)
+demo: $(STAMP) ## the main job on the embedded benchmark: PDM-Closed and SAH-Drive on 2 interplan scenarios per type, one scene render per type
 	$(BIN)/sah scenarios --split interplan --render outputs/demo/render --per-type 1
-	$(BIN)/sah simulate --split interplan planner=idm --out outputs/demo/interplan_idm
-	@echo "results: outputs/demo/interplan_idm/summary.md, scenes: outputs/demo/render"
+	$(BIN)/sah simulate --split interplan split.per_type=2 planner=pdm_closed --out outputs/demo/interplan_pdm_closed
+	$(BIN)/sah simulate --split interplan split.per_type=2 planner=sah_drive --out outputs/demo/interplan_sah_drive
+	@echo "results: outputs/demo/interplan_{pdm_closed,sah_drive}/summary.md, scenes: outputs/demo/render"
 
 test: $(STAMP) ## run the fast test suite (slow end-to-end tests excluded)
 	$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS)
