@@ -352,6 +352,8 @@ def test_sah_simulate_writes_the_run_folder(cache_dir, small_val14, tmp_path, ca
     (["planner=diffusion_es"], "not implemented yet"),
     (["max_steps=0"], "max_steps"),
     (["worker=nope"], "unknown worker 'nope'; valid"),
+    (["planner=idm", "controller=command_replay"], "planner idm stores none"),
+    (["controller=nope"], "unknown controller 'nope'"),
 ])
 def test_sah_simulate_bad_input(cache_dir, tmp_path, capsys, args, text):
     rc = main(["simulate", "--split", "val14", "split.per_type=1", "split.limit=1", f"cache_dir={cache_dir}",

@@ -31,11 +31,17 @@ def controller_name(cfg: DictConfig) -> str:
     from sah_cli.planners.registry import default_controller
     from sah_cli.sim.controllers import CONTROLLERS
 
+    from sah_cli.planners.registry import stores_commands
+
+    planner = OmegaConf.to_container(cfg.planner, resolve=True)
     name = cfg.controller.name
     if name == "auto":
-        name = default_controller(OmegaConf.to_container(cfg.planner, resolve=True))
+        name = default_controller(planner)
     if name not in CONTROLLERS:
         raise SahError(f"unknown controller '{name}'; valid: auto, {', '.join(CONTROLLERS)}")
+    if name == "command_replay" and not stores_commands(planner):
+        raise SahError(f"controller=command_replay plays the commands a planner stores, and planner "
+                       f"{planner.get('name')} stores none; use controller=two_stage (or auto)")
     return name
 
 

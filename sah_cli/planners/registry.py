@@ -18,6 +18,13 @@ PENDING = {
 }
 
 
+def stores_commands(cfg: dict) -> bool:
+    """Whether the planner's trajectories carry LQR commands (what ``command_replay`` plays)."""
+    if cfg.get("name") == "gate":
+        return cfg.get("inner") in SAH_VARIANTS
+    return cfg.get("name") in SAH_VARIANTS
+
+
 def default_controller(cfg: dict) -> str:
     """The controller ``controller=auto`` gives this planner: its config's ``controller`` key
     (SAH-Drive: command_replay, as SAH's scripts run it), else nuPlan's two_stage."""
