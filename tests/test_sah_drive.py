@@ -45,7 +45,7 @@ def test_stdp_update_clips_and_a_score_at_s1_changes_nothing():
     w_r, w_c = stdp_update(0.5, 0.5, p=100.0, d=84.0, cfg=nc)
     assert w_c == pytest.approx(1.0) and w_r == pytest.approx(0.5 - 0.3033, abs=1e-4)
     w_r, w_c = stdp_update(0.1, 0.95, p=85.0, d=20.0, cfg=nc)
-    assert w_c == 0.95 and w_r == 0.0  # exactly s1: no change (and no warning: the test runs with -W error)
+    assert w_c == 0.95 and w_r == 0.0  # exactly s1: no change (no warning either: the next test)
 
 
 @pytest.mark.filterwarnings("error")
@@ -236,6 +236,7 @@ def test_every_variant_runs_closed_loop(small_interplan, name):
     planner, run, info = _closed_loop(small_interplan[0], name, steps=21)
     assert run.num_steps == 22 and np.isfinite(run.ego).all()
     assert planner.stats.learning_steps == len([f for f in info.frames if f["learning_step"]]) >= 3
+    assert planner.stats.emergency_brakes == sum(f["emergency_brake"] for f in info.frames)
     assert all(f["label"] in (RULE, LEARNING) for f in info.frames)
     first = info.frames[0]
     assert first["rule_step"] and first["learning_step"] and first["n_proposals"] == 256

@@ -31,6 +31,7 @@ BASE_COLUMNS = ("scenario_id", "scenario_type", "split", "town", "planner", "obs
                 "score", "status", "error")
 TIMING_COLUMNS = ("planner_ms_mean", "planner_ms_median", "planner_ms_max", "planner_calls",
                   "sim_overhead_ms", "learning_activation", "learning_steps", "dropped_samples", "rule_fallbacks",
+                  "emergency_brakes",
                   "steps", "ended_early", "wall_s")
 
 
@@ -137,7 +138,7 @@ def simulate_task(task: Task) -> dict:
     stats = getattr(planner, "stats", None)  # SAH-Drive's counters; nan for planners without them
     if stats is not None:
         row.update(learning_steps=stats.learning_steps, dropped_samples=stats.dropped_samples,
-                   rule_fallbacks=stats.rule_fallbacks)
+                   rule_fallbacks=stats.rule_fallbacks, emergency_brakes=stats.emergency_brakes)
     return row
 
 
