@@ -33,6 +33,10 @@ def test_help_lists_all_subcommands():
 
 @pytest.mark.parametrize("cmd", ["study", "profile", "report"])
 def test_pending_commands_exit_2(cmd, capsys):
+    import importlib
+
+    if not getattr(importlib.import_module(f"sah_cli.cli.{cmd}"), "PENDING", None):
+        pytest.skip(f"sah {cmd} is built")  # its own tests cover it
     assert main([cmd, "seed=1", "--out", "/tmp/x"]) == 2
     err = capsys.readouterr().err
     assert "not implemented yet" in err and err.count("\n") == 1

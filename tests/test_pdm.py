@@ -488,7 +488,7 @@ def test_route_correction_and_dijkstra():
 def test_config_from_the_yaml_and_clear_errors():
     from omegaconf import OmegaConf
 
-    from sah_cli.cli.main import conf_dir
+    from sah_cli.confdir import conf_dir
 
     raw = OmegaConf.to_container(OmegaConf.load(conf_dir() / "planner" / "pdm_closed.yaml"))
     planner = build_pdm_planner(raw)

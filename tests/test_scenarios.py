@@ -227,7 +227,7 @@ def test_kerbside_obstacle_is_nudged_by_the_expert_and_stops_idm():
     def drive(name):
         from omegaconf import OmegaConf
 
-        from sah_cli.cli.main import conf_dir
+        from sah_cli.confdir import conf_dir
         cfg = OmegaConf.to_container(OmegaConf.load(conf_dir() / "planner" / f"{name}.yaml"), resolve=True)
         run, _ = run_scenario(sc, build_planner(cfg, sc), build_observation("nonreactive"),
                               build_controller("two_stage"))

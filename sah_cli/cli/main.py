@@ -14,6 +14,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from sah_cli.confdir import conf_dir
 from sah_cli.types import SahError
 
 #: Subcommands and the issue that builds each one (for "not implemented yet").
@@ -26,18 +27,10 @@ COMMANDS: dict[str, str] = {
     "report": "tables (CSV + Markdown) and plots from run folders",
     "scenarios": "list and render the scenarios of a split",
 }
-PENDING = {
-    "study": "the SAH-Drive planner",
-    "profile": "the SAH-Drive planner",
-    "report": "the reports issue",
-}
-
-
-def conf_dir() -> Path:
-    """The packaged Hydra config folder (``conf/`` in a checkout, ``sah_cli/conf`` when installed)."""
-    import sah_cli.conf
-
-    return Path(sah_cli.conf.__file__).resolve().parent
+#: Drivers that live in their own module ``sah_cli/cli/<name>.py`` as ``run(args, compose) -> int``
+#: (``args``: the parsed argparse namespace; ``compose``: :func:`compose`). A module that sets
+#: ``PENDING = "<what it waits for>"`` is not built yet and answers "not implemented yet".
+MODULE_DRIVERS = ("study", "profile", "report")
 
 
 def compose(config_name: str, overrides: list[str]):
@@ -76,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=text, description=text)
         sp.add_argument("overrides", nargs="*", help="Hydra overrides key=value")
         sp.add_argument("--out", type=Path, default=None, help="run folder (default outputs/<command>/<time>)")
-        if name in ("scenarios", "simulate", "ablate"):
+        if name in ("scenarios", "simulate", "ablate", "study"):
             sp.add_argument("--split", default=None, help="benchmark split (interplan, val14, test14-random, ...)")
         if name == "train":
             sp.add_argument("--dry-run", action="store_true", help="print parameters and dataset sizes, then exit")
@@ -97,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     runner: dict[str, Callable] = {"scenarios": _run_scenarios, "simulate": _run_simulate, "train": _run_train,
                                    "ablate": _run_ablate}
     try:
-        if args.command not in runner:
-            raise SahError(f"sah {args.command}: not implemented yet (comes with {PENDING[args.command]})")
+        if args.command in MODULE_DRIVERS:
+            return _run_module_driver(args)
         return runner[args.command](args)
     except SahError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -106,6 +99,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _run_module_driver(args) -> int:
+    import importlib
+
+    module = importlib.import_module(f"sah_cli.cli.{args.command}")
+    pending = getattr(module, "PENDING", None)
+    if pending:
+        raise SahError(f"sah {args.command}: not implemented yet (comes with {pending})")
+    return module.run(args, compose)
 
 
 def check_out_dir(path, flag: str = "--out") -> None:

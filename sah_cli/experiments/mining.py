@@ -28,7 +28,7 @@ def mining_planner_config() -> dict:
     """The PDM-Closed configuration used for mining (the packaged ``conf/planner/pdm_closed.yaml``)."""
     from omegaconf import OmegaConf
 
-    from sah_cli.cli.main import conf_dir
+    from sah_cli.confdir import conf_dir
 
     path = conf_dir() / "planner" / "pdm_closed.yaml"
     if not path.exists():
