@@ -15,7 +15,7 @@ import yaml
 from sah_cli.cli.main import main
 from sah_cli.cli.report import split_arguments
 from sah_cli.reports.paper import load_paper_figures, parse_paper_figures
-from sah_cli.reports.report import Settings, build_report, table_markdown
+from sah_cli.reports.report import Settings, build_report, report_markdown, table_markdown
 from sah_cli.reports.runs import collect, discover, load_run
 from sah_cli.reports.stats import bootstrap_ci, cell_stats
 from sah_cli.types import SahError
@@ -120,6 +120,15 @@ def test_table1_golden_layout(tmp_path):
     r = t.set_index("planner")
     assert r.loc["idm", "failed"] == 1 and r.loc["idm", "scenarios"] == 4  # the failed one counts 0
     assert r.loc["pdm_closed", "jaywalker_n"] == 2 and r.loc["pdm_closed", "overall_diff"] == pytest.approx(-7.0)
+    assert f"idm interplan/interplan: 1 of 4 scenarios failed (scored 0) [{idm}]" in rep.collection.notes
+
+
+def test_the_fast_diffusion_es_is_compared_with_the_papers_diffusion_es(tmp_path):
+    des = _run(tmp_path, "des", {"name": "diffusion_es_fast"}, "interplan", "interplan", _ip({"jaywalker": [10.0]}))
+    rep = _report([des])
+    row = rep.table1.iloc[0]
+    assert row["planner"] == "diffusion_es_fast" and row["jaywalker_paper"] == 13 and row["overall_paper"] == 57
+    assert "Paper figures of diffusion_es_fast: the paper's diffusion_es." in report_markdown(rep, S)
 
 
 def test_table2_golden_layout(tmp_path):
@@ -223,11 +232,15 @@ def test_an_ablate_folder_is_expanded_into_its_variants(tmp_path):
     _run(abl, "sah_drive", {"name": "sah_drive"}, "interplan", "interplan", _ip({"overtake": [70.0, 80.0]}))
     _run(abl, "sah_rule_only", {"name": "sah_rule_only"}, "interplan", "interplan", _ip({"overtake": [10.0, 8.0]}))
     (abl / "sah_learning_only").mkdir()  # a variant that did not finish
+    (abl / "sah_learning_only" / "config.yaml").write_text("seed: 0\n")
+    (abl / "sah_learning_only" / "simulate.log").write_text("")
+    (abl / "notes").mkdir()  # not a run: ignored
     (abl / "ablation.csv").write_text("variant\n")
     idm = _run(tmp_path, "idm", IDM_CFG, "interplan", "interplan", _ip({"overtake": [0.0, 0.0]}))
     runs, notes = discover([abl, idm, abl / "sah_drive"])
     assert runs == [abl / "sah_drive", abl / "sah_rule_only", idm]
-    assert any("sah_learning_only: no results.csv" in n for n in notes) and any("given twice" in n for n in notes)
+    assert notes == [f"{abl / 'sah_learning_only'}: a run without results.csv (not finished?): left out",
+                     f"{abl / 'sah_drive'}: given twice: read once"]
     t = _report([abl, idm]).table1.set_index("planner")
     assert list(t.index) == ["idm", "sah_drive", "sah_rule_only"]
     # the ablation variants' paper figures come from the paper's Table 3

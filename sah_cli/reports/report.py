@@ -38,6 +38,9 @@ TABLE2_COLUMNS: tuple[tuple[str, str], ...] = (
 SPLIT_LABELS = {"interplan": "interPlan", "val14": "Val14", "test14-random": "Test14-Random",
                 "test14-hard": "Test14-Hard"}
 OBS_SHORT = {"reactive": "R", "nonreactive": "NR"}
+#: Planner configs compared with another planner's published figures: the reduced-budget Diffusion-ES
+#: (conf/planner/diffusion_es_fast.yaml) stands in for the paper's Diffusion-ES.
+PAPER_ALIASES = {"diffusion_es_fast": "diffusion_es"}
 #: Per-column fields of the table CSVs, after the score itself (``<key>``).
 FIELDS = ("lo", "hi", "sd", "n", "seeds", "paper", "diff", "mark")
 
@@ -89,6 +92,10 @@ def _row_head(coll: Collection, r: int, seeds: set) -> dict:
             "seeds": ";".join("?" if s is None else str(s) for s in shown)}
 
 
+def _paper_name(planner: str) -> str:
+    return PAPER_ALIASES.get(planner, planner)
+
+
 def _stats(scores: np.ndarray, s: Settings) -> CellStats:
     return cell_stats(scores, s.resamples, s.confidence, s.seed)
 
@@ -113,7 +120,7 @@ def build_table1(coll: Collection, paper: PaperFigures, s: Settings) -> tuple[pd
         for key in keys:
             sel = scores if key == "overall" else scores[st_types == key]
             st = _stats(sel, s) if len(sel) else None
-            fig = paper.table1.get((coll.rows[c.row].planner, key))
+            fig = paper.table1.get((_paper_name(coll.rows[c.row].planner), key))
             for f, v in _fields(st, None if fig is None else fig.value, c.mark).items():
                 row[f"{key}_{f}" if f else key] = v
         rows.append(row)
@@ -137,7 +144,7 @@ def build_table2(coll: Collection, paper: PaperFigures, s: Settings) -> tuple[pd
         for split, obs in cols:
             c = mine.get((split, obs))
             st = _stats(c.scores(), s) if c is not None else None
-            fig = paper.table2.get((coll.rows[r].planner, split, obs))
+            fig = paper.table2.get((_paper_name(coll.rows[r].planner), split, obs))
             key = table2_key(split, obs)
             for f, v in _fields(st, None if fig is None else fig.value, c.mark if c else "").items():
                 row[f"{key}_{f}" if f else key] = v
@@ -209,6 +216,9 @@ def report_markdown(rep: Report, s: Settings, plots: Sequence[str] = ()) -> str:
         "`sah_cli/reports/paper_figures.csv`); Δ = ours - paper. Our benchmark is generated, not nuPlan's: "
         "Δ compares patterns, not the same scenarios.\n",
     ]
+    aliased = sorted({r.planner for r in rep.collection.rows if r.planner in PAPER_ALIASES})
+    if aliased:
+        text.append("Paper figures of " + ", ".join(f"{a}: the paper's {PAPER_ALIASES[a]}" for a in aliased) + ".\n")
     if rep.collection.notes:
         text.append("## Flags\n")
         text += [f"- {n}" for n in rep.collection.notes]

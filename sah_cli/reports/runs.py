@@ -33,7 +33,7 @@ from sah_cli.types import SahError
 REQUIRED = ("scenario_id", "scenario_type", "split", "planner", "observation", "score", "status")
 #: Planners whose results depend on the diffusion model config (``model``).
 MODEL_PLANNERS = frozenset({"sah_drive", "sah_rule_only", "sah_learning_only", "sah_score_rule",
-                            "sah_scenario_rule", "sah_neuron_only", "diffusion_es"})
+                            "sah_scenario_rule", "sah_neuron_only", "diffusion_es", "diffusion_es_fast"})
 #: Row order of the tables (the paper's baselines, then SAH-Drive and its ablations as in Table 3).
 PLANNER_ORDER = ("log_replay", "idm", "pdm_closed", "diffusion_es", "sah_drive", "sah_learning_only",
                  "sah_rule_only", "sah_score_rule", "sah_scenario_rule", "sah_neuron_only")
@@ -124,19 +124,20 @@ def _is_run(p: Path) -> bool:
     return (p / "results.csv").is_file()
 
 
-def _runs_inside(folder: Path, depth: int, skipped: list[Path]) -> list[Path]:
+def _unfinished_run(p: Path) -> bool:
+    """A folder ``sah simulate`` started (it writes config.yaml and simulate.log first) without results."""
+    return (p / "config.yaml").is_file() and ((p / "simulate.log").is_file() or (p / "rows").is_dir())
+
+
+def _runs_inside(folder: Path, depth: int, unfinished: list[Path]) -> list[Path]:
     found: list[Path] = []
     for sub in sorted(q for q in folder.iterdir() if q.is_dir()):
         if _is_run(sub):
             found.append(sub)
+        elif _unfinished_run(sub):
+            unfinished.append(sub)
         elif depth > 1:
-            inner = _runs_inside(sub, depth - 1, skipped)
-            if inner:
-                found += inner
-            else:
-                skipped.append(sub)
-        else:
-            skipped.append(sub)
+            found += _runs_inside(sub, depth - 1, unfinished)
     return found
 
 
@@ -159,12 +160,12 @@ def discover(paths: Sequence[Path]) -> tuple[list[Path], list[str]]:
         if _is_run(p):
             found = [p]
         else:
-            skipped: list[Path] = []
-            found = _runs_inside(p, MAX_DEPTH, skipped)
+            unfinished: list[Path] = []
+            found = _runs_inside(p, MAX_DEPTH, unfinished)
             if not found:
-                raise SahError(f"{p}: no results.csv (not a run folder, and no run folders inside)")
-            notes += [f"{s}: no results.csv (a variant or run that did not finish?): left out" for s in skipped
-                      if s.name not in ("logs", "viz", "rows")]
+                more = f" ({len(unfinished)} run(s) inside without results: not finished?)" if unfinished else ""
+                raise SahError(f"{p}: no results.csv (not a run folder, and no run folders inside){more}")
+            notes += [f"{u}: a run without results.csv (not finished?): left out" for u in unfinished]
         for f in found:
             if any(f.resolve() == r.resolve() for r in runs):
                 notes.append(f"{f}: given twice: read once")
@@ -366,6 +367,11 @@ def collect(parts: Sequence[RunPart], extra_notes: Sequence[str] = ()) -> Collec
                      f"[runs: {_runs_text(rows[i][1])}]")
 
     pooled = [(r, s, o, _pool(ps, notes)) for r, s, o, ps in cells]
+    for r, s, o, ps in pooled:
+        for p in ps:
+            if p.failed:
+                notes.append(f"{labels[r]} {s}/{o}: {p.failed} of {len(p.scenario_ids)} scenarios failed (scored 0) "
+                             f"[{p.path}]")
     marks = _mismatch_marks(pooled, labels, notes)
     out_cells = tuple(Cell(row=r, split=s, observation=o, parts=ps, mark=marks.get((r, s, o), ""))
                       for r, s, o, ps in sorted(pooled, key=lambda c: (c[0], c[1], c[2])))
