@@ -22,28 +22,19 @@ folder, then ``os.replace``).
 
 from __future__ import annotations
 
-import base64
-import errno
 import json
-import math
-import os
-import struct
-import uuid
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, NoReturn
+from typing import Any, BinaryIO
 
-import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
 from mcap.writer import CompressionType, Writer
-from shapely.errors import ShapelyError
-from shapely.geometry import MultiPolygon, Polygon
-from zstandard import ZstdError
 
 from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
+from sah_cli.scenario.codec import (DECODE_ERRORS, RawMcap, atomic_write, brief, dec_array, dec_bool,
+                                    dec_float, dec_int, dec_ints, dec_opt_int, dec_polygon, dec_polyline,
+                                    dec_str, dumps, enc_array, enc_float, enc_polygon, enc_polyline, fail,
+                                    read_mcap)
 from sah_cli.scenario.scenario import AgentTracks, Scenario
-from sah_cli.types import Behavior, LaneType, SahError, StateIdx, TurnKind
+from sah_cli.types import Behavior, LaneType, StateIdx, TurnKind
 
 __all__ = ["SCHEMA_VERSION", "load_scenario", "read_metadata", "save_scenario"]
 
@@ -53,17 +44,9 @@ METADATA_NAME = "sah"
 MAP_TOPIC = "/map"
 SCENARIO_TOPIC = "/scenario"
 EGO_TOPIC = "/ego"
+_KIND = "scenario file"
 
-_MAGIC = b"\x89MCAP0\r\n"
 _CHUNK_SIZE = 256 * 1024
-_ARRAY_DTYPES = frozenset({"<f8", "<i8", "|u1", "|b1"})
-
-# Errors the mcap reader can raise on damaged input (struct.error is not an McapError).
-_MCAP_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, OverflowError,
-                ZstdError, MemoryError)
-# Errors that decoding a damaged or foreign JSON payload can raise.
-_DECODE_ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError,
-                  RecursionError, ShapelyError)
 
 _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
@@ -158,120 +141,12 @@ _METADATA_TYPES: dict[str, type] = {
 }
 
 
-# ---------------------------------------------------------------------------------------------- errors
-def _fail(path: Path, problem: str) -> NoReturn:
-    raise SahError(f"{path}: {problem}")
-
-
-def _brief(exc: BaseException, limit: int = 160) -> str:
-    """``Type: message`` of an exception on one line, shortened to ``limit`` characters."""
-    text = " ".join(f"{type(exc).__name__}: {exc}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-# ---------------------------------------------------------------------------------------------- encoding
-def _enc_float(x: float) -> float | str:
-    """A float as a strict-JSON value (non-finite values become "NaN", "Infinity", "-Infinity")."""
-    x = float(x)
-    if math.isfinite(x):
-        return x
-    return "NaN" if math.isnan(x) else ("Infinity" if x > 0 else "-Infinity")
-
-
-def _dec_float(v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-        raise TypeError(f"expected a number, got {type(v).__name__}")
-    if isinstance(v, str) and v not in ("NaN", "Infinity", "-Infinity"):
-        raise ValueError(f"expected a number, got {v!r}")
-    return float(v)
-
-
-def _dec_int(v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise TypeError(f"expected an integer, got {type(v).__name__}")
-    return v
-
-
-def _dec_opt_int(v: Any) -> int | None:
-    return None if v is None else _dec_int(v)
-
-
-def _dec_bool(v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise TypeError(f"expected a boolean, got {type(v).__name__}")
-    return v
-
-
-def _dec_str(v: Any) -> str:
-    if not isinstance(v, str):
-        raise TypeError(f"expected a string, got {type(v).__name__}")
-    return v
-
-
-def _dec_ints(v: Any) -> tuple[int, ...]:
-    if not isinstance(v, list):
-        raise TypeError(f"expected a list, got {type(v).__name__}")
-    return tuple(_dec_int(x) for x in v)
-
-
-def _enc_array(arr: np.ndarray) -> dict:
-    arr = np.asarray(arr)
-    dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
-    if dtype.str not in _ARRAY_DTYPES:
-        raise ValueError(f"cannot store arrays of dtype {arr.dtype}")
-    raw = np.ascontiguousarray(arr, dtype=dtype).tobytes()
-    return {"dtype": dtype.str, "shape": list(arr.shape), "data": base64.b64encode(raw).decode("ascii")}
-
-
-def _dec_array(d: Any) -> np.ndarray:
-    dtype = _dec_str(d["dtype"])
-    if dtype not in _ARRAY_DTYPES:
-        raise ValueError(f"unsupported array dtype {dtype!r}")
-    shape = _dec_ints(d["shape"])
-    raw = base64.b64decode(_dec_str(d["data"]), validate=True)
-    return np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape).copy()
-
-
-def _enc_polyline(xy: np.ndarray) -> list[list[float]]:
-    return np.asarray(xy, dtype=np.float64).tolist()
-
-
-def _dec_polyline(v: Any) -> np.ndarray:
-    if not isinstance(v, list):
-        raise TypeError(f"expected a list of points, got {type(v).__name__}")
-    return np.array([[_dec_float(c) for c in p] for p in v], dtype=np.float64)
-
-
-def _enc_polygon(poly: Polygon | MultiPolygon) -> dict:
-    if isinstance(poly, MultiPolygon):
-        return {"polygons": [_enc_polygon(p) for p in poly.geoms]}
-    if not isinstance(poly, Polygon):
-        raise TypeError(f"expected a Polygon, got {type(poly).__name__}")
-    if poly.is_empty:
-        return {"exterior": [], "interiors": []}
-    return {"exterior": [list(c) for c in poly.exterior.coords],
-            "interiors": [[list(c) for c in ring.coords] for ring in poly.interiors]}
-
-
-def _dec_polygon(d: Any) -> Polygon | MultiPolygon:
-    if "polygons" in d:
-        parts = d["polygons"]
-        if not isinstance(parts, list):
-            raise TypeError("polygons must be a list")
-        return MultiPolygon([_dec_polygon(p) for p in parts])
-    exterior = _dec_polyline(d["exterior"])
-    if len(exterior) == 0:
-        return Polygon()
-    if not isinstance(d["interiors"], list):
-        raise TypeError("interiors must be a list")
-    return Polygon(exterior, [_dec_polyline(r) for r in d["interiors"]])
-
-
+# ---------------------------------------------------------------------------------------------- documents
 def _encode_map(m: RoadMap) -> dict:
     lanes = [{
-        "id": int(ln.id), "centerline": _enc_polyline(ln.centerline),
-        "left_boundary": _enc_polyline(ln.left_boundary), "right_boundary": _enc_polyline(ln.right_boundary),
-        "width": _enc_float(ln.width), "speed_limit": _enc_float(ln.speed_limit),
+        "id": int(ln.id), "centerline": enc_polyline(ln.centerline),
+        "left_boundary": enc_polyline(ln.left_boundary), "right_boundary": enc_polyline(ln.right_boundary),
+        "width": enc_float(ln.width), "speed_limit": enc_float(ln.speed_limit),
         "roadblock": int(ln.roadblock),
         "left": None if ln.left is None else int(ln.left),
         "right": None if ln.right is None else int(ln.right),
@@ -288,18 +163,18 @@ def _encode_map(m: RoadMap) -> dict:
     } for rb in m.roadblocks.values()]
     programs = [{
         "id": int(k), "junction": int(p.junction), "phases": [[int(g) for g in ph] for ph in p.phases],
-        "green_s": [_enc_float(g) for g in p.green_s], "yellow_s": _enc_float(p.yellow_s),
-        "all_red_s": _enc_float(p.all_red_s), "offset_s": _enc_float(p.offset_s),
+        "green_s": [enc_float(g) for g in p.green_s], "yellow_s": enc_float(p.yellow_s),
+        "all_red_s": enc_float(p.all_red_s), "offset_s": enc_float(p.offset_s),
     } for k, p in m.light_programs.items()]
     return {
         "name": str(m.name),
         "left_hand": bool(m.left_hand),
         "lanes": lanes,
         "roadblocks": roadblocks,
-        "intersections": [{"id": int(k), "polygon": _enc_polygon(p)} for k, p in m.intersections.items()],
-        "crosswalks": [_enc_polygon(p) for p in m.crosswalks],
-        "carparks": [_enc_polygon(p) for p in m.carparks],
-        "extra_drivable": [_enc_polygon(p) for p in m.extra_drivable],
+        "intersections": [{"id": int(k), "polygon": enc_polygon(p)} for k, p in m.intersections.items()],
+        "crosswalks": [enc_polygon(p) for p in m.crosswalks],
+        "carparks": [enc_polygon(p) for p in m.carparks],
+        "extra_drivable": [enc_polygon(p) for p in m.extra_drivable],
         "light_programs": programs,
     }
 
@@ -308,43 +183,43 @@ def _decode_map(d: Any) -> RoadMap:
     lanes: dict[int, Lane] = {}
     for ld in d["lanes"]:
         lane = Lane(
-            id=_dec_int(ld["id"]), centerline=_dec_polyline(ld["centerline"]),
-            left_boundary=_dec_polyline(ld["left_boundary"]),
-            right_boundary=_dec_polyline(ld["right_boundary"]),
-            width=_dec_float(ld["width"]), speed_limit=_dec_float(ld["speed_limit"]),
-            roadblock=_dec_int(ld["roadblock"]), left=_dec_opt_int(ld["left"]),
-            right=_dec_opt_int(ld["right"]), predecessors=_dec_ints(ld["predecessors"]),
-            successors=_dec_ints(ld["successors"]), is_connector=_dec_bool(ld["is_connector"]),
-            turn=TurnKind(_dec_int(ld["turn"])), light_group=_dec_opt_int(ld["light_group"]),
-            intersection=_dec_opt_int(ld["intersection"]), lane_type=LaneType(_dec_int(ld["lane_type"])),
-            oncoming=_dec_opt_int(ld["oncoming"]),
+            id=dec_int(ld["id"]), centerline=dec_polyline(ld["centerline"]),
+            left_boundary=dec_polyline(ld["left_boundary"]),
+            right_boundary=dec_polyline(ld["right_boundary"]),
+            width=dec_float(ld["width"]), speed_limit=dec_float(ld["speed_limit"]),
+            roadblock=dec_int(ld["roadblock"]), left=dec_opt_int(ld["left"]),
+            right=dec_opt_int(ld["right"]), predecessors=dec_ints(ld["predecessors"]),
+            successors=dec_ints(ld["successors"]), is_connector=dec_bool(ld["is_connector"]),
+            turn=TurnKind(dec_int(ld["turn"])), light_group=dec_opt_int(ld["light_group"]),
+            intersection=dec_opt_int(ld["intersection"]), lane_type=LaneType(dec_int(ld["lane_type"])),
+            oncoming=dec_opt_int(ld["oncoming"]),
         )
         if lane.id in lanes:
             raise ValueError(f"duplicate lane id {lane.id}")
         lanes[lane.id] = lane
     roadblocks: dict[int, Roadblock] = {}
     for rd in d["roadblocks"]:
-        rb = Roadblock(id=_dec_int(rd["id"]), lanes=_dec_ints(rd["lanes"]),
-                       is_connector=_dec_bool(rd["is_connector"]),
-                       intersection=_dec_opt_int(rd["intersection"]))
+        rb = Roadblock(id=dec_int(rd["id"]), lanes=dec_ints(rd["lanes"]),
+                       is_connector=dec_bool(rd["is_connector"]),
+                       intersection=dec_opt_int(rd["intersection"]))
         roadblocks[rb.id] = rb
     programs: dict[int, LightProgram] = {}
     for pd in d["light_programs"]:
-        programs[_dec_int(pd["id"])] = LightProgram(
-            junction=_dec_int(pd["junction"]), phases=tuple(_dec_ints(ph) for ph in pd["phases"]),
-            green_s=tuple(_dec_float(g) for g in pd["green_s"]), yellow_s=_dec_float(pd["yellow_s"]),
-            all_red_s=_dec_float(pd["all_red_s"]), offset_s=_dec_float(pd["offset_s"]),
+        programs[dec_int(pd["id"])] = LightProgram(
+            junction=dec_int(pd["junction"]), phases=tuple(dec_ints(ph) for ph in pd["phases"]),
+            green_s=tuple(dec_float(g) for g in pd["green_s"]), yellow_s=dec_float(pd["yellow_s"]),
+            all_red_s=dec_float(pd["all_red_s"]), offset_s=dec_float(pd["offset_s"]),
         )
     return RoadMap(
-        name=_dec_str(d["name"]),
+        name=dec_str(d["name"]),
         lanes=lanes,
         roadblocks=roadblocks,
-        intersections={_dec_int(e["id"]): _dec_polygon(e["polygon"]) for e in d["intersections"]},
-        crosswalks=tuple(_dec_polygon(p) for p in d["crosswalks"]),
-        carparks=tuple(_dec_polygon(p) for p in d["carparks"]),
+        intersections={dec_int(e["id"]): dec_polygon(e["polygon"]) for e in d["intersections"]},
+        crosswalks=tuple(dec_polygon(p) for p in d["crosswalks"]),
+        carparks=tuple(dec_polygon(p) for p in d["carparks"]),
         light_programs=programs,
-        left_hand=_dec_bool(d["left_hand"]),
-        extra_drivable=tuple(_dec_polygon(p) for p in d["extra_drivable"]),
+        left_hand=dec_bool(d["left_hand"]),
+        extra_drivable=tuple(dec_polygon(p) for p in d["extra_drivable"]),
     )
 
 
@@ -366,9 +241,9 @@ def _encode_scenario(sc: Scenario) -> dict:
         "agent_behavior": int(sc.agent_behavior), "early_stop": bool(sc.early_stop),
         "route": [int(r) for r in sc.route], "goal_lanes": [int(r) for r in sc.goal_lanes],
         "meta_json": _meta_json(sc.meta),
-        "arrays": {name: _enc_array(getattr(sc, name)) for name in _SCENARIO_ARRAYS},
+        "arrays": {name: enc_array(getattr(sc, name)) for name in _SCENARIO_ARRAYS},
         "agents": {"lanes": [[int(x) for x in ln] for ln in a.lanes],
-                   **{name: _enc_array(getattr(a, name)) for name in _AGENT_ARRAYS}},
+                   **{name: enc_array(getattr(a, name)) for name in _AGENT_ARRAYS}},
     }
 
 
@@ -377,18 +252,18 @@ def _decode_scenario(d: Any, road_map: RoadMap) -> Scenario:
     lanes = ad["lanes"]
     if not isinstance(lanes, list):
         raise TypeError("agents.lanes must be a list")
-    agents = AgentTracks(lanes=tuple(_dec_ints(ln) for ln in lanes),
-                         **{name: _dec_array(ad[name]) for name in _AGENT_ARRAYS})
-    meta = json.loads(_dec_str(d["meta_json"]))
+    agents = AgentTracks(lanes=tuple(dec_ints(ln) for ln in lanes),
+                         **{name: dec_array(ad[name]) for name in _AGENT_ARRAYS})
+    meta = json.loads(dec_str(d["meta_json"]))
     if not isinstance(meta, dict):
         raise TypeError("meta must be a JSON object")
-    arrays = {name: _dec_array(d["arrays"][name]) for name in _SCENARIO_ARRAYS}
+    arrays = {name: dec_array(d["arrays"][name]) for name in _SCENARIO_ARRAYS}
     return Scenario(
-        id=_dec_str(d["id"]), type=_dec_str(d["type"]), town=_dec_str(d["town"]), seed=_dec_int(d["seed"]),
-        duration_s=_dec_float(d["duration_s"]), map=road_map, agents=agents,
-        route=_dec_ints(d["route"]), goal_lanes=_dec_ints(d["goal_lanes"]),
-        agent_behavior=Behavior(_dec_int(d["agent_behavior"])), early_stop=_dec_bool(d["early_stop"]),
-        dt=_dec_float(d["dt"]), meta=meta, **arrays,
+        id=dec_str(d["id"]), type=dec_str(d["type"]), town=dec_str(d["town"]), seed=dec_int(d["seed"]),
+        duration_s=dec_float(d["duration_s"]), map=road_map, agents=agents,
+        route=dec_ints(d["route"]), goal_lanes=dec_ints(d["goal_lanes"]),
+        agent_behavior=Behavior(dec_int(d["agent_behavior"])), early_stop=dec_bool(d["early_stop"]),
+        dt=dec_float(d["dt"]), meta=meta, **arrays,
     )
 
 
@@ -401,22 +276,18 @@ def _metadata_record(sc: Scenario, generator_version: str) -> dict[str, str]:
     }
 
 
-def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
-
-
 # ---------------------------------------------------------------------------------------------- writing
 def _write_records(f: BinaryIO, scenario: Scenario, generator_version: str) -> None:
     """Write the whole MCAP (header, metadata, /map, /scenario, /ego, summary, footer) to ``f``."""
-    map_bytes = _dumps(_encode_map(scenario.map))
-    scenario_bytes = _dumps(_encode_scenario(scenario))
+    map_bytes = dumps(_encode_map(scenario.map))
+    scenario_bytes = dumps(_encode_scenario(scenario))
     writer = Writer(f, chunk_size=_CHUNK_SIZE, compression=CompressionType.ZSTD)
     writer.start(profile="", library="sah_cli")
     writer.add_metadata(METADATA_NAME, _metadata_record(scenario, generator_version))
     channels = {}
     topics = ((MAP_TOPIC, _MAP_SCHEMA), (SCENARIO_TOPIC, _SCENARIO_SCHEMA), (EGO_TOPIC, _EGO_SCHEMA))
     for topic, schema in topics:
-        schema_id = writer.register_schema(schema["title"], "jsonschema", _dumps(schema))
+        schema_id = writer.register_schema(schema["title"], "jsonschema", dumps(schema))
         channels[topic] = writer.register_channel(topic, "json", schema_id)
     writer.add_message(channels[MAP_TOPIC], log_time=0, data=map_bytes, publish_time=0)
     writer.add_message(channels[SCENARIO_TOPIC], log_time=0, data=scenario_bytes, publish_time=0)
@@ -426,7 +297,7 @@ def _write_records(f: BinaryIO, scenario: Scenario, generator_version: str) -> N
         msg = {"t": round((k - scenario.start_index) * scenario.dt, 9), "x": float(ego[k, StateIdx.X]),
                "y": float(ego[k, StateIdx.Y]), "yaw": float(ego[k, StateIdx.YAW]),
                "vx": float(ego[k, StateIdx.VX])}
-        writer.add_message(channels[EGO_TOPIC], log_time=ns, data=_dumps(msg), publish_time=ns, sequence=k)
+        writer.add_message(channels[EGO_TOPIC], log_time=ns, data=dumps(msg), publish_time=ns, sequence=k)
     writer.finish()
 
 
@@ -447,119 +318,33 @@ def save_scenario(scenario: Scenario, path: Path, generator_version: str = "") -
         SahError: when the file cannot be written (permissions, full disk, ...).
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    except OSError as e:
-        _fail(path, f"cannot write ({e.strerror or e})")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            _write_records(f, scenario, generator_version)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise SahError(f"{path}: cannot write ({e.strerror or e})") from e
-        raise
+    atomic_write(path, lambda f: _write_records(f, scenario, generator_version))
 
 
 # ---------------------------------------------------------------------------------------------- reading
-@dataclass
-class RawMcap:
-    """The sah metadata record and the messages ``(log time ns, bytes)`` of chosen topics of one MCAP."""
-
-    metadata: dict[str, str] | None
-    messages: dict[str, list[tuple[int, bytes]]]
-    encodings: dict[str, str]
-
-
-def _check_magic(f: BinaryIO, path: Path) -> int:
-    """Check the leading and trailing MCAP magic; returns the file size."""
-    head = f.read(len(_MAGIC))
-    if not head:
-        _fail(path, "empty file, not an MCAP file")
-    if head != _MAGIC[: len(head)]:
-        _fail(path, "not an MCAP file (bad magic)")
-    size = f.seek(0, os.SEEK_END)
-    if size < 2 * len(_MAGIC):
-        _fail(path, f"truncated MCAP file ({size} bytes)")
-    f.seek(size - len(_MAGIC))
-    if f.read(len(_MAGIC)) != _MAGIC:
-        _fail(path, "truncated or unfinished MCAP file (no footer; the writer was interrupted or the "
-                    "file was cut)")
-    f.seek(0)
-    return size
-
-
-def read_mcap(path: Path, topics: tuple[str, ...], metadata_name: str = METADATA_NAME,
-              kind: str = "scenario file") -> RawMcap:
-    """Read the ``metadata_name`` metadata record and the messages of ``topics`` (only when the
-    record exists), turning every failure into a one-line SahError naming the file. Shared by the
-    scenario files and the simulation logs (``sah_cli.sim.simlog``)."""
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except IsADirectoryError:
-        _fail(path, f"is a folder, not a {kind}")
-    except OSError as e:
-        _fail(path, f"cannot read ({e.strerror or e})")
-    with f:
-        try:
-            size = _check_magic(f, path)
-            # no record can be longer than the file: a damaged length field fails fast instead of
-            # asking for gigabytes
-            reader = SeekingReader(f, validate_crcs=True, record_size_limit=size)
-            metadata = None
-            for record in reader.iter_metadata():
-                if record.name == metadata_name:
-                    metadata = dict(record.metadata)
-                    break
-            messages: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
-            encodings: dict[str, str] = {}
-            if topics and metadata is not None:
-                for _schema, channel, message in reader.iter_messages(topics=list(topics),
-                                                                      log_time_order=False):
-                    messages[channel.topic].append((int(message.log_time), bytes(message.data)))
-                    encodings[channel.topic] = channel.message_encoding
-        except OSError as e:
-            if e.errno == errno.EINVAL:  # a seek to a damaged (negative) offset
-                _fail(path, f"corrupt MCAP file (bad offset: {e.strerror or e})")
-            _fail(path, f"cannot read ({e.strerror or e})")
-        except _MCAP_ERRORS as e:
-            _fail(path, f"corrupt MCAP file ({_brief(e)})")
-    return RawMcap(metadata, messages, encodings)
-
-
 def _parse_metadata(path: Path, raw: dict[str, str] | None, check_version: bool) -> dict[str, Any]:
     if raw is None:
-        _fail(path, f"not a sah scenario log (no '{METADATA_NAME}' metadata record)")
+        fail(path, f"not a sah scenario log (no '{METADATA_NAME}' metadata record)")
     version_text = raw.get("schema_version")
     if version_text is None:
-        _fail(path, "not a sah scenario log (the sah metadata has no schema_version)")
+        fail(path, "not a sah scenario log (the sah metadata has no schema_version)")
     try:
         version = int(version_text)
     except ValueError:
-        _fail(path, f"bad schema version {version_text!r} in the sah metadata")
+        fail(path, f"bad schema version {version_text!r} in the sah metadata")
     if check_version and version != SCHEMA_VERSION:
-        _fail(path, f"schema version {version}, this sah reads {SCHEMA_VERSION}; regenerate it")
+        fail(path, f"schema version {version}, this sah reads {SCHEMA_VERSION}; regenerate it")
     out: dict[str, Any] = dict(raw)
     if version != SCHEMA_VERSION:
         out["schema_version"] = version
         return out
     for key, kind in _METADATA_TYPES.items():
         if key not in raw:
-            _fail(path, f"bad sah metadata (no '{key}')")
+            fail(path, f"bad sah metadata (no '{key}')")
         try:
             out[key] = kind(raw[key])
         except ValueError:
-            _fail(path, f"bad sah metadata ({key}={raw[key]!r} is not a {kind.__name__})")
+            fail(path, f"bad sah metadata ({key}={raw[key]!r} is not a {kind.__name__})")
     return out
 
 
@@ -583,22 +368,22 @@ def read_metadata(path: Path, check_version: bool = True) -> dict[str, Any]:
             log, or (with ``check_version``) of another schema version.
     """
     path = Path(path)
-    raw = read_mcap(path, ())
+    raw = read_mcap(path, (), metadata_name=METADATA_NAME, kind=_KIND)
     return _parse_metadata(path, raw.metadata, check_version)
 
 
 def _single_message(path: Path, raw: RawMcap, topic: str) -> Any:
     msgs = raw.messages[topic]
     if not msgs:
-        _fail(path, f"not a sah scenario log (no {topic} message)")
+        fail(path, f"not a sah scenario log (no {topic} message)")
     if len(msgs) > 1:
-        _fail(path, f"corrupt scenario log ({len(msgs)} messages on {topic}, expected 1)")
+        fail(path, f"corrupt scenario log ({len(msgs)} messages on {topic}, expected 1)")
     if raw.encodings[topic] != "json":
-        _fail(path, f"corrupt scenario log ({topic} has encoding {raw.encodings[topic]!r}, expected 'json')")
+        fail(path, f"corrupt scenario log ({topic} has encoding {raw.encodings[topic]!r}, expected 'json')")
     try:
         return json.loads(msgs[0][1])
     except ValueError as e:  # JSONDecodeError and UnicodeDecodeError
-        _fail(path, f"corrupt {topic} message ({_brief(e)})")
+        fail(path, f"corrupt {topic} message ({brief(e)})")
 
 
 def load_scenario(path: Path) -> Scenario:
@@ -619,27 +404,27 @@ def load_scenario(path: Path) -> Scenario:
             content cannot be decoded.
     """
     path = Path(path)
-    raw = read_mcap(path, (MAP_TOPIC, SCENARIO_TOPIC))
+    raw = read_mcap(path, (MAP_TOPIC, SCENARIO_TOPIC), metadata_name=METADATA_NAME, kind=_KIND)
     metadata = _parse_metadata(path, raw.metadata, check_version=True)
     map_doc = _single_message(path, raw, MAP_TOPIC)
     scenario_doc = _single_message(path, raw, SCENARIO_TOPIC)
     try:
         version = scenario_doc["schema_version"]
     except (KeyError, TypeError):
-        _fail(path, f"corrupt {SCENARIO_TOPIC} message (no schema_version)")
+        fail(path, f"corrupt {SCENARIO_TOPIC} message (no schema_version)")
     if version != SCHEMA_VERSION:
-        _fail(path, f"schema version {version}, this sah reads {SCHEMA_VERSION}; regenerate it")
+        fail(path, f"schema version {version}, this sah reads {SCHEMA_VERSION}; regenerate it")
     try:
         road_map = _decode_map(map_doc)
-    except _DECODE_ERRORS as e:
-        _fail(path, f"corrupt {MAP_TOPIC} message ({_brief(e)})")
+    except DECODE_ERRORS as e:
+        fail(path, f"corrupt {MAP_TOPIC} message ({brief(e)})")
     try:
         scenario = _decode_scenario(scenario_doc, road_map)
         digest = scenario.digest
-    except _DECODE_ERRORS as e:
-        _fail(path, f"corrupt {SCENARIO_TOPIC} message ({_brief(e)})")
+    except DECODE_ERRORS as e:
+        fail(path, f"corrupt {SCENARIO_TOPIC} message ({brief(e)})")
     if digest != metadata["digest"]:
-        _fail(path, f"content digest {digest} does not match the recorded {metadata['digest']} "
+        fail(path, f"content digest {digest} does not match the recorded {metadata['digest']} "
                     "(file corrupt or edited); regenerate it")
     return scenario
 

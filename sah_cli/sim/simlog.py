@@ -50,19 +50,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import uuid
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, NoReturn
+from typing import Any, BinaryIO
 
 import numpy as np
 import shapely
 from mcap.writer import CompressionType, Writer
 
 from sah_cli.geometry import box_corners, boxes_overlap
-from sah_cli.scenario.io import _DECODE_ERRORS, RawMcap, _brief, _dec_float, _enc_float, read_mcap
+from sah_cli.scenario.codec import (DECODE_ERRORS, NON_FINITE, RawMcap, atomic_write, brief, dec_float, dumps,
+                                    enc_float, fail, read_mcap)
 from sah_cli.scenario.scenario import Scenario
 from sah_cli.sim.loop import RunInfo
 from sah_cli.sim.types import PACIFICA, AgentHistory, SimRun, rear_axle_to_center
@@ -351,14 +349,6 @@ _SAH_TOPICS = (T_METADATA, T_EGO, T_AGENTS, T_LIGHTS, T_PLANNER, T_PROPOSALS)
 
 
 # ============================================================================ helpers
-def _fail(path: Path, problem: str) -> NoReturn:
-    raise SahError(f"{path}: {problem}")
-
-
-def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
-
-
 def _ns(k: int, dt: float) -> int:
     return LOG_EPOCH_NS + int(round(k * dt * 1e9))
 
@@ -467,7 +457,7 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, (int, np.integer)):
         return int(v)
     if isinstance(v, (float, np.floating)):
-        return _enc_float(float(v))
+        return enc_float(float(v))
     if v is None or isinstance(v, str):
         return v
     return str(v)
@@ -478,7 +468,7 @@ def _unjson(v: Any) -> Any:
         return {k: _unjson(x) for k, x in v.items()}
     if isinstance(v, list):
         return [_unjson(x) for x in v]
-    if isinstance(v, str) and v in ("NaN", "Infinity", "-Infinity"):
+    if isinstance(v, str) and v in NON_FINITE:
         return float(v)
     return v
 
@@ -579,12 +569,12 @@ def _write_records(f: BinaryIO, scenario: Scenario, run: SimRun, info, planner: 
             continue
         name = schema["title"]
         if name not in schema_ids:
-            schema_ids[name] = writer.register_schema(name, "jsonschema", _dumps(schema))
+            schema_ids[name] = writer.register_schema(name, "jsonschema", dumps(schema))
         channels[topic] = writer.register_channel(topic, "json", schema_ids[name])
     seq = dict.fromkeys(channels, 0)
 
     def put(topic: str, ns: int, msg: dict) -> None:
-        writer.add_message(channels[topic], log_time=ns, data=_dumps(msg), publish_time=ns, sequence=seq[topic])
+        writer.add_message(channels[topic], log_time=ns, data=dumps(msg), publish_time=ns, sequence=seq[topic])
         seq[topic] += 1
 
     ns0 = _ns(0, dt)
@@ -635,9 +625,9 @@ def _write_records(f: BinaryIO, scenario: Scenario, run: SimRun, info, planner: 
                         "color": _rgba(_LIGHT_HEX.get(lights[col[g]], "#8a8a8a"))} for g, x, y in spots]
             put(T_SCENE_LIGHTS, ns, _scene([_entity(ns, "lights", spheres=spheres)]))
             last_lights = lights
-        put(T_EGO, ns, {"step": k, "t": t, **{c: _enc_float(e[j]) for j, c in enumerate(EGO_COLUMNS)}})
+        put(T_EGO, ns, {"step": k, "t": t, **{c: enc_float(e[j]) for j, c in enumerate(EGO_COLUMNS)}})
         put(T_AGENTS, ns, {"step": k, "t": t, "ids": [int(ag.ids[i]) for i in rows],
-                           "states": [[_enc_float(v) for v in ag.states[i, k]] for i in rows]})
+                           "states": [[enc_float(v) for v in ag.states[i, k]] for i in rows]})
         put(T_LIGHTS, ns, {"step": k, "t": t, "groups": groups, "states": lights})
         if k < calls:
             tr = trajs[k] if trajs else None
@@ -647,7 +637,7 @@ def _write_records(f: BinaryIO, scenario: Scenario, run: SimRun, info, planner: 
             put(T_PLANNER, ns, {
                 "step": k, "t": t, "mode": modes[k], "planner_ms": float(info.planner_ms[k]),
                 "dt": None if tr is None else float(tr.dt),
-                "trajectory": None if poses is None else [[_enc_float(v) for v in row] for row in poses],
+                "trajectory": None if poses is None else [[enc_float(v) for v in row] for row in poses],
                 "num_proposals": n_props, "trace": _jsonable(frames[k]) if k < len(frames) else None})
             if poses is not None:
                 put(T_PLAN, ns, _scene([_entity(ns, "plan", metadata=[("mode", modes[k] or "none")],
@@ -660,29 +650,6 @@ def _write_records(f: BinaryIO, scenario: Scenario, run: SimRun, info, planner: 
                                                      lines=lines)]))
         f.flush()
     writer.finish()
-
-
-def _atomic_write(path: Path, fill: Callable[[BinaryIO], None]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    except OSError as e:
-        _fail(path, f"cannot write ({e.strerror or e})")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fill(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise SahError(f"{path}: cannot write ({e.strerror or e})") from e
-        raise
 
 
 def write_sim_log(path: Path, scenario: Scenario, run: SimRun, info, *, planner: str, observation: str,
@@ -708,7 +675,7 @@ def write_sim_log(path: Path, scenario: Scenario, run: SimRun, info, *, planner:
     path = Path(path)
     info = RunInfo() if info is None else info
     _check_inputs(run, info)
-    _atomic_write(path, lambda f: _write_records(f, scenario, run, info, planner, observation, metrics))
+    atomic_write(path, lambda f: _write_records(f, scenario, run, info, planner, observation, metrics))
     return path
 
 
@@ -768,13 +735,13 @@ def _read_raw(path: Path) -> RawMcap:
 def _docs(path: Path, raw: RawMcap, topic: str) -> list[tuple[int, Any]]:
     msgs = raw.messages[topic]
     if msgs and raw.encodings.get(topic) != "json":
-        _fail(path, f"corrupt simulation log ({topic} has encoding {raw.encodings.get(topic)!r}, expected 'json')")
+        fail(path, f"corrupt simulation log ({topic} has encoding {raw.encodings.get(topic)!r}, expected 'json')")
     out = []
     for ns, data in msgs:
         try:
             out.append((ns, json.loads(data)))
         except ValueError as e:
-            _fail(path, f"corrupt {topic} message ({_brief(e)})")
+            fail(path, f"corrupt {topic} message ({brief(e)})")
     return out
 
 
@@ -784,9 +751,9 @@ def _by_step(path: Path, topic: str, docs: list[tuple[int, Any]], count: int) ->
         docs = sorted((d for _, d in docs), key=lambda d: d["step"])
         steps = [d["step"] for d in docs]
     except (KeyError, TypeError) as e:
-        _fail(path, f"corrupt {topic} message ({_brief(e)})")
+        fail(path, f"corrupt {topic} message ({brief(e)})")
     if steps != list(range(count)):
-        _fail(path, f"corrupt simulation log ({len(steps)} messages on {topic}, expected steps 0..{count - 1})")
+        fail(path, f"corrupt simulation log ({len(steps)} messages on {topic}, expected steps 0..{count - 1})")
     return docs
 
 
@@ -795,7 +762,7 @@ def _floats(row: Any, n: int | None = None) -> list[float]:
         raise TypeError(f"expected a list of numbers, got {type(row).__name__}")
     if n is not None and len(row) != n:
         raise ValueError(f"expected {n} numbers, got {len(row)}")
-    return [_dec_float(v) for v in row]
+    return [dec_float(v) for v in row]
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -814,13 +781,13 @@ def read_sim_log(path: Path) -> SimLog:
     path = Path(path)
     raw = _read_raw(path)
     if raw.metadata is None:
-        _fail(path, f"not a sah simulation log (no '{METADATA_NAME}' metadata record)")
+        fail(path, f"not a sah simulation log (no '{METADATA_NAME}' metadata record)")
     version = raw.metadata.get("schema_version")
     if version != str(SIM_LOG_SCHEMA_VERSION):
-        _fail(path, f"simulation log schema version {version}, this sah reads {SIM_LOG_SCHEMA_VERSION}")
+        fail(path, f"simulation log schema version {version}, this sah reads {SIM_LOG_SCHEMA_VERSION}")
     meta_docs = _docs(path, raw, T_METADATA)
     if len(meta_docs) != 1:
-        _fail(path, f"corrupt simulation log ({len(meta_docs)} messages on {T_METADATA}, expected 1)")
+        fail(path, f"corrupt simulation log ({len(meta_docs)} messages on {T_METADATA}, expected 1)")
     meta = meta_docs[0][1]
     topic = T_METADATA
     try:
@@ -862,7 +829,7 @@ def read_sim_log(path: Path) -> SimLog:
             if d["mode"] is not None and not isinstance(d["mode"], str):
                 raise TypeError(f"mode must be a string or null, got {type(d['mode']).__name__}")
             modes.append(d["mode"])
-        planner_ms = [_dec_float(d["planner_ms"]) for d in planner_docs]
+        planner_ms = [dec_float(d["planner_ms"]) for d in planner_docs]
         traces = [d.get("trace") for d in planner_docs]
         if any(t is not None and not isinstance(t, dict) for t in traces):
             raise TypeError("trace must be an object or null")
@@ -878,13 +845,13 @@ def read_sim_log(path: Path) -> SimLog:
         for ns, d in _docs(path, raw, topic):
             lines = d["entities"][0]["lines"]
             if lines:
-                pts = [[[_dec_float(p["x"]), _dec_float(p["y"])] for p in ln["points"]] for ln in lines]
+                pts = [[[dec_float(p["x"]), dec_float(p["y"])] for p in ln["points"]] for ln in lines]
                 proposals[step_of[ns]] = _frozen(np.array(pts, dtype=np.float64))
         agents = AgentHistory(ids, types, size, states, valid)
     except SahError:
         raise
-    except _DECODE_ERRORS as e:
-        _fail(path, f"corrupt {topic} message ({_brief(e)})")
+    except DECODE_ERRORS as e:
+        fail(path, f"corrupt {topic} message ({brief(e)})")
     metadata = {k: v for k, v in meta.items() if k != "agents"}
     metadata["metrics"] = None if metadata.get("metrics") is None else _unjson(metadata["metrics"])
     return SimLog(path=path, metadata=metadata, ego=_frozen(ego), agents=agents, light_groups=_frozen(groups),

@@ -22,7 +22,7 @@ from sah_cli.geometry import Array
 from sah_cli.planners.pdm.collision import obb_distance
 from sah_cli.planners.pdm.comfort import is_comfortable
 from sah_cli.planners.pdm.config import DEFAULT_SAH_SCORER, SAHScorerConfig
-from sah_cli.planners.pdm.scorer import (Footprints, ScoreResult, ScoringContext, _check_states,
+from sah_cli.planners.pdm.scorer import (Footprints, ScoreResult, ScoringContext, check_states,
                                          driving_direction_compliance, drivable_area_compliance, ego_areas,
                                          find_hits, no_at_fault_collision, normalise_progress, progress_along,
                                          time_to_collision)
@@ -134,7 +134,7 @@ class SAHScorer:
     def score(self, states: Array, ctx: ScoringContext) -> ScoreResult:
         """Score simulated proposals ``[N, T, S]``; the scores are on a ``[0, cfg.scale]`` scale."""
         cfg = self.cfg
-        states = _check_states(states)
+        states = check_states(states)
         fp = Footprints.of(states, ctx.vehicle)
         areas = ego_areas(fp, ctx.drivable, cfg.map_box_reduction)
         offsets = tuple(sorted(set(cfg.ttc_offsets) | {0}))

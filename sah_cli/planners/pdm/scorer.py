@@ -292,7 +292,8 @@ def normalise_progress(raw: Array, multiplicative: Array, threshold: float) -> A
     return out
 
 
-def _check_states(states: Array) -> Array:
+def check_states(states: Array) -> Array:
+    """The scorers' input check: ``states`` as a float64 ``[N, T >= 2, S]`` array, else ValueError."""
     states = np.asarray(states, dtype=np.float64)
     if states.ndim != 3 or states.shape[1] < 2 or states.shape[2] < len(S):
         raise ValueError(f"scorer: states must be [N, T >= 2, {len(S)}], got {states.shape}")
@@ -318,7 +319,7 @@ class PDMScorer:
             The scores in [0, 1] and every term.
         """
         cfg = self.cfg
-        states = _check_states(states)
+        states = check_states(states)
         fp = Footprints.of(states, ctx.vehicle)
         areas = ego_areas(fp, ctx.drivable, cfg.map_box_reduction)
         offsets = tuple(sorted(set(cfg.ttc_offsets) | {0}))
