@@ -360,3 +360,16 @@ def test_report_over_two_tiny_simulate_runs(small_interplan, cache_dir, tmp_path
     with redirect_stdout(io.StringIO()):
         assert main(["report", *map(str, runs), "report.bootstrap.resamples=200", "--out", str(tmp_path / "r2")]) == 0
     assert (tmp_path / "r2" / "table1.csv").read_text() == (out / "table1.csv").read_text()
+
+
+def test_a_seed_column_in_the_results_wins_over_the_config(tmp_path):
+    a = _run(tmp_path, "a", PDM_CFG, "interplan", "interplan", _ip({"nudge": [60.0]}), seed=0)
+    b = _run(tmp_path, "b", PDM_CFG, "interplan", "interplan", _ip({"nudge": [80.0]}), seed=0)
+    df = pd.read_csv(b / "results.csv").assign(seed=4)
+    df.to_csv(b / "results.csv", index=False)
+    t = _report([a, b]).table1
+    assert len(t) == 1 and t.loc[0, "seeds"] == "0;4" and t.loc[0, "nudge"] == 70.0
+    two = pd.concat([df, df]).assign(scenario_id=["interplan/nudge/000", "interplan/nudge/001"], seed=[1, 2])
+    two.to_csv(b / "results.csv", index=False)
+    with pytest.raises(SahError, match="several seeds"):
+        load_run(b)

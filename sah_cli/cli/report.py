@@ -58,7 +58,8 @@ def settings(cfg: DictConfig):
 def run(args, compose) -> int:
     from rich.console import Console
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
 
     from sah_cli.cli.main import check_out_dir
     from sah_cli.cli.simulate import default_out
@@ -76,10 +77,11 @@ def run(args, compose) -> int:
     err = Console(stderr=True)
     parts = []
     with Progress(TextColumn("[bold]report[/] reading {task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True,
+                  disable=not err.is_terminal) as bar:
         job = bar.add_task("run folders", total=len(runs))
         for r in runs:
-            bar.update(job, description=str(r))
+            bar.update(job, description=escape(str(r)))
             parts += load_run(r)
             bar.advance(job)
     coll = collect(parts, notes)

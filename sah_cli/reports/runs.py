@@ -236,6 +236,12 @@ def load_run(path: Path) -> list[RunPart]:
         if len(versions) > 1:
             raise SahError(f"{f}: rows of {len(versions)} generator versions ({', '.join(map(str, versions))})")
         version = versions.pop() if versions else _text(cfg.get("generator_version"))
+        part_seed = seed
+        if "seed" in g.columns:  # a seed column, where results carry one, wins over the config's
+            seeds = set(pd.to_numeric(g["seed"], errors="coerce").dropna().astype(int))
+            if len(seeds) > 1:
+                raise SahError(f"{f}: rows of several seeds ({', '.join(map(str, sorted(seeds)))}) in one run")
+            part_seed = seeds.pop() if seeds else seed
         controllers = sorted(set(g["controller"].astype(str))) if "controller" in g.columns else []
         controller = ",".join(controllers) if controllers else str((cfg.get("controller") or {}).get("name"))
         planner_cfg = cfg.get("planner") or {}
@@ -243,7 +249,7 @@ def load_run(path: Path) -> list[RunPart]:
         if planner in MODEL_PLANNERS or planner_cfg.get("inner") in MODEL_PLANNERS:
             row_config["model"] = cfg.get("model")
         g = g.sort_values("scenario_id")
-        parts.append(RunPart(path=path, split=split, observation=obs, planner=planner, seed=seed,
+        parts.append(RunPart(path=path, split=split, observation=obs, planner=planner, seed=part_seed,
                              generator_version=version, row_config=row_config,
                              observation_config=cfg.get("observation") or {},
                              scenario_ids=tuple(g["scenario_id"]), scenario_types=tuple(g["scenario_type"]),
