@@ -222,6 +222,9 @@ def test_another_generator_version_is_marked(tmp_path):
     assert rep.table2.set_index("planner").loc["idm", "val14_R_mark"] == "‡"
     assert any(n.startswith("‡ scenario generator version: most result sets have gen-11") and "gen-10" in n
                for n in rep.collection.notes)
+    # a real-data split has no generator: not compared
+    e = _run(tmp_path, "e", IDM_CFG, "av2", "nonreactive", {"av2/log_a/000": 50.0})
+    assert all(cell.mark == "" for cell in _report([a, e]).collection.cells if cell.split == "av2")
     # none recorded anywhere: said, not hidden
     d = _report([_run(tmp_path, "d", PDM_CFG, "interplan", "interplan", _ip({"nudge": [70.0]}))])
     assert any("record no scenario generator version" in n for n in d.collection.notes)

@@ -417,19 +417,22 @@ def _mismatch_marks(cells: list[tuple[int, str, str, tuple[RunPart, ...]]], labe
             + "; ".join(f"{labels[r]} ({o}): {len(ps[0].scenario_ids)} scenarios"
                         f"{f', {len(set(ps[0].scenario_ids) & set(ref_cell[3][0].scenario_ids))} shared'}"
                         f" [{ps[0].path}]" for r, _, o, ps in odd))
-    # generator version, over the whole report
-    versions = [c[3][0].generator_version for c in cells]
+    # generator version, over the whole report (real-data splits have no generator)
+    from sah_cli.scenario.splits import REAL
+
+    generated = [c for c in cells if c[1] not in REAL]
+    versions = [c[3][0].generator_version for c in generated]
     known = {v for v in versions if v is not None}
     if len(set(versions)) > 1:
-        ref = _reference(versions, [len(c[3][0].scenario_ids) for c in cells])
-        odd = [c for c, v in zip(cells, versions) if v != ref]
+        ref = _reference(versions, [len(c[3][0].scenario_ids) for c in generated])
+        odd = [c for c, v in zip(generated, versions) if v != ref]
         for r, s, o, _ in odd:
             marks[(r, s, o)] = marks.get((r, s, o), "") + MARK_GENERATOR
         notes.append(f"{MARK_GENERATOR} scenario generator version: most result sets have {ref or 'none recorded'}; "
                      "these differ and are not comparable: "
                      + "; ".join(f"{labels[r]} {s}/{o}: {ps[0].generator_version or 'none recorded'} [{ps[0].path}]"
                                  for r, s, o, ps in odd))
-    elif not known:
+    elif generated and not known:
         notes.append("the run folders record no scenario generator version (results column or config key "
                      "`generator_version`): whether their scenarios come from the same generator could not be checked")
     return marks
