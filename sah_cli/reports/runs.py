@@ -345,6 +345,11 @@ def collect(parts: Sequence[RunPart], extra_notes: Sequence[str] = ()) -> Collec
         depth = max(len(b) for b in by_cell.values())
         base = len(rows)
         rows += [(planner, []) for _ in range(depth)]
+        first = next(c for c in configs if c[0] == planner)
+        if first != (planner, canon):
+            ref = next(i for i, (pl, _) in enumerate(rows) if pl == planner)
+            described.append((base, ref, "its configuration differs: "
+                              f"{config_differences(cfg_of[first], cfg_of[(planner, canon)])}"))
         for (split, obs), batches in by_cell.items():
             ordered = sorted(batches.values(), key=lambda ps: (-len(ps[0].scenario_ids), str(ps[0].path)))
             for k, ps in enumerate(ordered):
@@ -353,11 +358,6 @@ def collect(parts: Sequence[RunPart], extra_notes: Sequence[str] = ()) -> Collec
                 if k:
                     described.append((base + k, base, f"its {split}/{obs} results differ in "
                                       f"{_batch_difference(ordered[0][0], ps[0])}"))
-        first = next(c for c in configs if c[0] == planner)
-        if first != (planner, canon):
-            ref = next(i for i, (pl, _) in enumerate(rows) if pl == planner)
-            described.append((base, ref, "its configuration differs: "
-                              f"{config_differences(cfg_of[first], cfg_of[(planner, canon)])}"))
 
     # labels: the planner name, numbered where one name has several rows
     count: dict[str, int] = {}
