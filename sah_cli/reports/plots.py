@@ -35,7 +35,7 @@ def bar_plot(table: pd.DataFrame, columns: Sequence[tuple[str, str]], path: Path
         err = np.vstack([np.where(np.isfinite(lo), mean - lo, 0.0), np.where(np.isfinite(hi), hi - mean, 0.0)])
         ax.bar(pos[has], mean[has], width * 0.9, color=colors(i % 10), label=str(r["planner"]),
                yerr=err[:, has], capsize=2.5, error_kw={"elinewidth": 1.0, "ecolor": "0.2"})
-        shown = np.isfinite(paper)
+        shown = np.isfinite(paper) & has  # the paper's figure beside a bar of ours
         if shown.any():
             ax.scatter(pos[shown], paper[shown], marker="D", s=18, color="black", zorder=3,
                        label=None if paper_drawn else "paper")
@@ -47,8 +47,7 @@ def bar_plot(table: pd.DataFrame, columns: Sequence[tuple[str, str]], path: Path
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, ncol=min(4, n_rows + 1), loc="upper left", bbox_to_anchor=(0.0, -0.12 if n_cols > 6
                                                                                       else -0.08), frameon=False)
-    fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
+    fig.savefig(tmp, bbox_inches="tight")  # the legend below the axes included
     plt.close(fig)
     tmp.replace(path)
