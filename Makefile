@@ -19,14 +19,22 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP) ## create .venv and install sah with its dev tools
 
+RAY_STAMP := $(VENV)/.ray-installed-stamp
+$(RAY_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[dev,ray]'
+	touch $(RAY_STAMP)
+
 demo: $(STAMP) ## the main job on the embedded benchmark: PDM-Closed and SAH-Drive on 2 interplan scenarios per type, one scene render per type
 	$(BIN)/sah scenarios --split interplan --render outputs/demo/render --per-type 1
 	$(BIN)/sah simulate --split interplan split.per_type=2 planner=pdm_closed --out outputs/demo/interplan_pdm_closed
 	$(BIN)/sah simulate --split interplan split.per_type=2 planner=sah_drive --out outputs/demo/interplan_sah_drive
 	@echo "results: outputs/demo/interplan_{pdm_closed,sah_drive}/summary.md, scenes: outputs/demo/render"
 
-test: $(STAMP) ## run the fast test suite (slow end-to-end tests excluded)
-	$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS)
+test: $(STAMP) ## run the fast test suite (slow end-to-end tests and the Ray tests excluded)
+	$(BIN)/pytest -q -m "not slow and not ray" $(PYTEST_ARGS)
+
+test-ray: $(RAY_STAMP) ## install the optional Ray extra (+48 packages, ~355 MB) and test worker=ray on a local Ray
+	$(BIN)/pytest -q -m ray $(PYTEST_ARGS)
 
 test-full: $(STAMP) ## run every test, slow ones included
 	$(BIN)/pytest -q $(PYTEST_ARGS)
@@ -41,4 +49,4 @@ clean: ## remove caches (keeps .venv and outputs)
 	rm -rf .pytest_cache .ruff_cache build *.egg-info
 	find . -name __pycache__ -not -path './.venv/*' -prune -exec rm -rf {} +
 
-.PHONY: help setup demo test test-full bench lint clean
+.PHONY: help setup demo test test-ray test-full bench lint clean

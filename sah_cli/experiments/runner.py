@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import socket
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -110,7 +111,7 @@ def simulate_task(task: Task) -> dict:
         if task.logs_dir is not None:
             _write_log(task, sc, run, info, obs_name, metrics)
         if task.viz_dir is not None:
-            from sah_cli.sim.simlog import render_sim_run
+            from sah_cli.sim.runview import render_sim_run
 
             name = task.scenario_id.replace("/", "__")
             render_sim_run(sc, (run, info), Path(task.viz_dir) / f"{name}.png",
@@ -202,12 +203,21 @@ def _init_worker() -> None:
         pass
 
 
-def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> None:
-    """Run ``tasks`` with the configured worker, calling ``on_row`` as each finishes."""
+def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None],
+            task_fn: Callable[[Task], dict] = simulate_task) -> None:
+    """Run ``tasks`` with the configured worker, calling ``on_row`` as each finishes.
+
+    ``task_fn`` runs one task (default :func:`simulate_task`, which never raises); a task that
+    raises anyway, or whose worker dies, becomes a failed row.
+    """
     name = worker.get("name", "process")
     if name == "sequential" or len(tasks) <= 1 and name != "ray":
         for t in tasks:
-            on_row(simulate_task(t))
+            try:
+                row = task_fn(t)
+            except Exception as exc:
+                row = _failed_row(t, f"task raised {type(exc).__name__}: {exc}", t.observation.get("name", "auto"))
+            on_row(row)
         return
     if name == "process":
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -217,7 +227,7 @@ def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> 
         n = max(1, min(int(n), len(tasks)))
         pool = ProcessPoolExecutor(max_workers=n, initializer=_init_worker)
         try:
-            pending = {pool.submit(simulate_task, t): t for t in tasks}
+            pending = {pool.submit(task_fn, t): t for t in tasks}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -234,7 +244,7 @@ def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> 
         pool.shutdown(wait=True)
         return
     if name == "ray":
-        _execute_ray(tasks, worker, on_row)
+        _execute_ray(tasks, worker, on_row, task_fn)
         return
     raise SahError(f"unknown worker '{name}'; valid: sequential, process, ray")
 
@@ -252,43 +262,90 @@ def _terminate(pool) -> None:
         proc.join(timeout=30)
 
 
-def _execute_ray(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]) -> None:
+def check_ray_address(address: str, timeout_s: float) -> None:
+    """Fail fast, in one line, when nothing answers at a Ray ``address`` (``ray://HOST:PORT`` for
+    a Ray Client server, ``HOST:PORT`` for a cluster's GCS; ``auto`` / ``local`` are Ray's own).
+
+    A TCP connect with ``timeout_s`` (``worker.connect_timeout_s``): ``ray.init`` itself retries
+    an unreachable address for a long time.
+    """
+    if address in ("auto", "local"):
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise SahError(f"worker.address '{address}': expected ray://HOST:PORT, HOST:PORT or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise SahError(f"worker=ray: nothing answers at {address} within {timeout_s:g} s "
+                       f"({exc.strerror or type(exc).__name__}); is the cluster up (ray start --head)?") from None
+
+
+def check_worker(worker: dict) -> None:
+    """Reject a worker config that cannot run, in one line, before any scenario is touched: an
+    unknown worker, a bad ``connect_timeout_s``, a Ray ``address`` where nothing answers."""
+    name = worker.get("name", "process")
+    if name not in ("sequential", "process", "ray"):
+        raise SahError(f"unknown worker '{name}'; valid: sequential, process, ray")
+    if name != "ray":
+        return
+    timeout = worker.get("connect_timeout_s", 10)
+    if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or timeout <= 0:
+        raise SahError(f"worker.connect_timeout_s must be a number > 0, got {timeout!r}")
+    if worker.get("address"):
+        check_ray_address(str(worker["address"]), float(timeout))
+
+
+def _execute_ray(tasks: list[Task], worker: dict, on_row: Callable[[dict], None],
+                 task_fn: Callable[[Task], dict] = simulate_task) -> None:
+    address = worker.get("address")
+    check_worker(worker)
     try:
         import ray
     except ImportError:
         raise SahError("worker=ray needs Ray, which is not installed: pip install '.[ray]'") from None
     if not ray.is_initialized():
-        kwargs = {"address": worker.get("address")} if worker.get("address") else {}
-        if worker.get("num_cpus") and not worker.get("address"):
+        kwargs = {"address": address} if address else {"include_dashboard": bool(worker.get("dashboard", False))}
+        if worker.get("num_cpus") and not address:
             kwargs["num_cpus"] = int(worker["num_cpus"])
         try:
             ray.init(ignore_reinit_error=True, log_to_driver=False, **kwargs)
         except Exception as exc:
-            raise SahError(f"worker=ray: cannot start or reach Ray ({exc})") from None
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise SahError(f"worker=ray: cannot start or reach Ray ({msg})") from None
 
     @ray.remote(num_cpus=1)
     def _remote(task: Task) -> dict:
         _init_worker()
-        return simulate_task(task)
+        return task_fn(task)
 
     refs = {_remote.remote(t): t for t in tasks}
-    while refs:
-        done, _ = ray.wait(list(refs), num_returns=1)
-        for ref in done:
-            task = refs.pop(ref)
-            try:
-                row = ray.get(ref)
-            except Exception as exc:
-                row = _failed_row(task, f"ray task failed: {type(exc).__name__}: {exc}",
-                                  task.observation.get("name", "auto"))
-            on_row(row)
+    try:
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                task = refs.pop(ref)
+                try:
+                    row = ray.get(ref)
+                except Exception as exc:  # the task raised (RayTaskError) or its worker died
+                    cause = getattr(exc, "cause", None) or exc
+                    text = str(cause).strip().splitlines()
+                    row = _failed_row(task, f"ray task failed: {type(cause).__name__}: {text[0] if text else ''}",
+                                      task.observation.get("name", "auto"))
+                on_row(row)
+    except BaseException:  # Ctrl-C: do not leave the queued tasks running on the cluster
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        raise
 
 
 def run_tasks(tasks: list[Task], out: Path, worker: dict, *, resume: bool = True,
-              progress: Callable[[dict | None, int, int], None] | None = None) -> list[dict]:
+              progress: Callable[[dict | None, int, int], None] | None = None,
+              task_fn: Callable[[Task], dict] = simulate_task) -> list[dict]:
     """Run every task not already finished in ``out``; return all rows in task order.
 
-    ``progress(row, done, total)`` is called once at the start (row None) and after each row.
+    ``progress(row, done, total)`` is called once at the start (row None) and after each row;
+    ``task_fn``: see :func:`execute`.
     """
     rows: dict[str, dict] = {}
     todo = []
@@ -308,7 +365,7 @@ def run_tasks(tasks: list[Task], out: Path, worker: dict, *, resume: bool = True
         if progress:
             progress(row, len(rows), len(tasks))
 
-    execute(todo, worker, on_row)
+    execute(todo, worker, on_row, task_fn)
     return [rows[t.scenario_id] for t in tasks if t.scenario_id in rows]
 
 
