@@ -37,10 +37,11 @@ A = "val14/starting_straight_traffic_light_intersection_traversal/000"
 B = "interplan/overtake/000"
 
 
-def _trace(planner, scenario, ms, labels, work, score=80.0, load=1.5):
+def _trace(planner, scenario, ms, labels, work, score=80.0, load=1.5, proposals=None):
     stype = scenario.split("/")[1]
     return Trace(planner=planner, scenario=scenario, scenario_type=stype, dt=0.1,
                  wall_ms=np.asarray(ms, dtype=float), labels=tuple(labels), work=tuple(work), score=score,
+                 proposals=None if proposals is None else np.asarray(proposals),
                  facts={"load_1m": load, "cpu": "test cpu"})
 
 
@@ -49,7 +50,7 @@ def _fixed():
     keeps the given order within a scenario)."""
     return [
         _trace("sah_drive", A, [400.0, 0.01, 0.02, 20.0], ["rule", "learning", "learning", "learning"],
-               ["learning", "reuse", "reuse", "rule"]),
+               ["learning", "reuse", "reuse", "rule"], proposals=[256, 0, 0, 0]),
         _trace("pdm_closed", A, [40.0, 50.0, 60.0, 30.0], ["rule"] * 4, ["plan"] * 4, score=90.0),
         _trace("pdm_closed", B, [100.0, 100.0], ["rule"] * 2, ["plan"] * 2, score=70.0, load=2.25),
         _trace("sah_drive", B, [50.0, 50.0], ["rule", "rule"], ["rule", "reuse"], score=float("nan"), load=2.25),
@@ -58,13 +59,15 @@ def _fixed():
 
 def test_profile_csv_layout_from_fixed_traces():
     df = trace_frame(_fixed())
-    assert tuple(df.columns) == CSV_COLUMNS == ("iteration", "planner", "scenario", "wall_ms", "label", "work")
+    assert tuple(df.columns) == CSV_COLUMNS == ("iteration", "planner", "scenario", "wall_ms", "label", "work",
+                                                "proposals")
     assert len(df) == 12
     assert list(df["iteration"][:4]) == [0, 1, 2, 3] and list(df["iteration"][8:10]) == [0, 1]
     assert list(df["planner"][:5]) == ["sah_drive"] * 4 + ["pdm_closed"]
     assert list(df["label"][:4]) == ["rule", "learning", "learning", "learning"]
     assert list(df["work"][:4]) == ["learning", "reuse", "reuse", "rule"]
     assert df["wall_ms"].tolist()[:4] == [400.0, 0.01, 0.02, 20.0]
+    assert df["proposals"].tolist()[:6] == [256, 0, 0, 0, 0, 0]
     assert trace_frame([]).columns.tolist() == list(CSV_COLUMNS)
 
 
@@ -93,6 +96,20 @@ def test_summary_numbers_and_markdown_golden():
     assert np.isnan(alone.iloc[0]["vs_pdm"]) and "| 1.050 | - | 10.0 |" in summary_markdown(alone)
 
 
+def test_learning_steps_golden():
+    traces = _fixed()
+    traces.append(_trace("sah_drive", "interplan/nudge/000", [900.0, 1.0, 300.0, 1.0, 800.0],
+                         ["learning"] * 5, ["learning", "reuse", "learning", "reuse", "learning"],
+                         proposals=[256, 0, 128, 0, 64]))
+    md = prof.learning_markdown(traces).splitlines()
+    assert md[0] == ("| scenario | planner | learning steps | median ms | slowest ms | proposals (min-max) "
+                     "| share of total |")
+    assert md[2] == f"| {A} | sah_drive | 1 | 400.0 | 400.0 | 256-256 | 95.2 % |"
+    assert md[3] == "| interplan/nudge/000 | sah_drive | 3 | 800.0 | 900.0 | 64-256 | 99.9 % |"
+    assert len(md) == 4  # the traces without a learning step have no row
+    assert prof.learning_markdown(traces[1:4]) == ""
+
+
 def test_paper_comparison_golden():
     traces = _fixed()
     md = paper_markdown(summary_table(traces), {t.scenario: t.scenario_type for t in traces}).splitlines()
@@ -107,10 +124,11 @@ def test_trace_round_trip_and_consistency():
     t = _fixed()[0]
     back = Trace.from_json(json.loads(json.dumps(t.to_json())))
     assert back.labels == t.labels and back.work == t.work and np.array_equal(back.wall_ms, t.wall_ms)
+    assert back.proposals.tolist() == [256, 0, 0, 0]
     assert back.score == t.score and back.facts == t.facts
     nan_score = Trace.from_json(json.loads(json.dumps(_fixed()[3].to_json())))
     assert np.isnan(nan_score.score)
-    with pytest.raises(SahError, match="4 times, 3 labels"):
+    with pytest.raises(SahError, match="4 times, 3 labels, 4 work entries, 4 proposal counts"):
         _trace("sah_drive", A, [1, 2, 3, 4], ["rule"] * 3, ["rule"] * 4)
     assert prof._spans(["rule", "rule", "learning", "rule"]) == [("rule", 0, 2), ("learning", 2, 3), ("rule", 3, 4)]
 
@@ -182,6 +200,7 @@ def test_scenario_ids():
                 "interplan/overtake/000/1"):
         with pytest.raises(SahError, match="sah scenarios --split val14 --per-type 1"):
             parse_scenario_id(bad)
+    assert parse_scenario_id("av2/adcf7d18").split == "av2"  # real logs: <split>/<log id>, checked on loading
     with pytest.raises(SahError, match="pool ids"):
         parse_scenario_id("test14-hard/changing_lane/000")
     with pytest.raises(SahError, match="training log pool"):
@@ -239,6 +258,14 @@ def test_bad_input_is_one_line_exit_2_before_any_work(args, text, tmp_path, caps
     assert not out.exists() and list(cache.iterdir()) == []
 
 
+def test_an_unknown_real_log_is_one_line_and_leaves_no_run_folder(tmp_path, capsys):
+    out = tmp_path / "prof"
+    assert main(["profile", "scenario=av2/no-such-log", f"cache_dir={tmp_path / 'cache'}", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "error: unknown scenario 'av2/no-such-log'; list them with `sah scenarios --split av2`" in err
+    assert err.count("\n") == 1 and not out.exists()
+
+
 def test_out_that_is_a_file_is_one_line(tmp_path, capsys):
     file = tmp_path / "taken"
     file.write_text("x")
@@ -250,6 +277,10 @@ def test_out_that_is_a_file_is_one_line(tmp_path, capsys):
 # ---------------------------------------------------------------------------- end to end
 # cheap SAH-Drive: 6 frames (a learning step at 0, a rule step at 5), 32 diffusion proposals
 TINY = ["max_steps=6", "planner.regulator.n_init=32", "planner.regulator.n_max=32"]
+
+
+def _scores(paths) -> dict[str, float]:
+    return {p.name: json.loads(p.read_text())["trace"]["score"] for p in paths}
 
 
 def test_profile_end_to_end_and_resume(cache_dir, tmp_path):
@@ -272,10 +303,12 @@ def test_profile_end_to_end_and_resume(cache_dir, tmp_path):
     assert (sah["work"][sah["iteration"] == 5] == "rule").all()
     assert set(sah["work"][~sah["iteration"].isin([0, 5])]) == {"reuse"}
     assert set(df[df["planner"] == "pdm_closed"]["work"]) == {"plan"}
+    assert (sah["proposals"][sah["iteration"] == 0] == 32).all() and (df["proposals"][df["iteration"] != 0] == 0).all()
     assert set(df["label"]) <= {"rule", "learning"} and (df["wall_ms"] > 0).all()
     md = (out / "profile.md").read_text()
     assert buf.getvalue() == md
     for needle in (f"| {A} | pdm_closed | 6 |", f"| {A} | sah_drive | 6 |", f"| {B} | sah_drive | 6 |",
+                   "## Learning steps", f"| {B} | sah_drive | 1 |",
                    "## Against the paper", "## Machine", "1 intra-op thread(s)", "### interplan",
                    "| overtake | 50.00 % (1/1) |", "max_steps=6", "applied to sah_drive"):
         assert needle in md, needle
@@ -287,6 +320,8 @@ def test_profile_end_to_end_and_resume(cache_dir, tmp_path):
     # a rerun simulates nothing: every trace file is the one written the first time, the tables the same
     traces = sorted((out / "traces").glob("*.json"))
     assert len(traces) == 4
+    first_scores = _scores(traces)
+    assert len(first_scores) == 4 and all(isinstance(v, float) for v in first_scores.values())
     stamps = {p: p.stat().st_mtime_ns for p in traces}
     with redirect_stdout(io.StringIO()) as again:
         assert main(args) == 0
@@ -301,6 +336,16 @@ def test_profile_end_to_end_and_resume(cache_dir, tmp_path):
         assert main(args) == 0
     assert lost.exists()
     assert {p: p.stat().st_mtime_ns for p in traces if p != lost} == {p: s for p, s in stamps.items() if p != lost}
+
+    # resume=false runs every trace again; what the planners did (labels, steps, scores) is the same,
+    # only the measured times differ
+    with redirect_stdout(io.StringIO()):
+        assert main(["profile", "resume=false", *args[1:]]) == 0
+    assert all(p.stat().st_mtime_ns != stamps[p] for p in traces)
+    fresh = pd.read_csv(out / "profile.csv")
+    cols = ["iteration", "planner", "scenario", "label", "work"]
+    assert fresh[cols].equals(df[cols])
+    assert _scores(traces) == first_scores
 
 
 def test_an_interrupted_profile_keeps_its_finished_traces(cache_dir, tmp_path, monkeypatch, capsys):

@@ -111,15 +111,13 @@ def run(args, compose) -> int:
     base, jobs, runs, notes = compose_jobs(list(args.overrides), compose)
     check_out_dir(out)
     err = Console(stderr=True)
-    out.mkdir(parents=True, exist_ok=True)
     # the composed config, with each profiled planner's own (overrides applied) in place of the default one
     doc = OmegaConf.to_container(base, resolve=True)
     doc.pop("planner", None)
     doc["planners"] = {j.name: j.planner for j in jobs}
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(doc)))
     cache = Path(base.cache_dir) if base.cache_dir else default_cache_dir()
     md = run_profile(jobs, out, cache, resume=bool(base.resume), activation=activation_table(runs) if runs else None,
-                     notes=notes, say=err.print, console=err)
+                     notes=notes, config_text=OmegaConf.to_yaml(OmegaConf.create(doc)), say=err.print, console=err)
     print(md, end="")
     err.print(f"profile in {out / 'profile.md'}, {out / 'profile.csv'} and {out / 'profile.png'}")
     return 0

@@ -32,7 +32,7 @@ BASELINE = "pdm_closed"
 #: The planner whose rule / learning stages are shaded in the plot (when it was profiled).
 HYBRID = "sah_drive"
 #: ``profile.csv``'s columns, in order.
-CSV_COLUMNS = ("iteration", "planner", "scenario", "wall_ms", "label", "work")
+CSV_COLUMNS = ("iteration", "planner", "scenario", "wall_ms", "label", "work", "proposals")
 #: ``summary_table``'s columns, in order.
 SUMMARY_COLUMNS = ("scenario", "planner", "frames", "total_s", "per_sim_s", "vs_pdm", "median_ms", "max_ms",
                    "max_frame", "learning_steps", "activation", "score", "load_1m")
@@ -41,6 +41,8 @@ SUMMARY_COLUMNS = ("scenario", "planner", "frames", "total_s", "per_sim_s", "vs_
 PAPER = {"regular": {"pdm_closed": 13.66, "sah_drive": 16.15, "activation": 0.0670},
          "long-tail": {"pdm_closed": 26.18, "sah_drive": 25.17, "activation": 0.4333}}
 TRACE_DIR = "traces"
+#: Part of every trace's key: a trace stored in another layout is run again, not misread.
+TRACE_VERSION = 2
 #: The plot's stage shading (the paper's Fig. 5: green rule, yellow learning).
 RULE_COLOR, LEARNING_COLOR = "#d4ecd0", "#f9e49a"
 HOW_TO_FIND = "list them with `sah scenarios --split val14 --per-type 1` (or --split interplan, test14-random, ...)"
@@ -53,7 +55,8 @@ class Trace:
     ``wall_ms`` ``[T]``: the planner call's wall time; ``labels`` ``[T]``: the label of the
     trajectory it returned (``rule`` / ``learning``; PDM-Closed is always ``rule``); ``work``
     ``[T]``: what the call computed (SAH-Drive: ``reuse`` between replans, ``rule``, ``learning``;
-    a planner without a per-frame record: ``plan``).
+    a planner without a per-frame record: ``plan``); ``proposals`` ``[T]``: the diffusion proposals
+    sampled in the call (the regulator's N at a learning step, else 0).
     """
 
     planner: str
@@ -64,13 +67,16 @@ class Trace:
     labels: tuple[str, ...]
     work: tuple[str, ...]
     score: float
+    proposals: np.ndarray | None = None  # None: no proposals anywhere (zeros)
     facts: dict = field(default_factory=dict)  # the machine when the trace ran (``machine_facts``)
 
     def __post_init__(self) -> None:
         n = len(self.wall_ms)
-        if len(self.labels) != n or len(self.work) != n:
+        if self.proposals is None:
+            object.__setattr__(self, "proposals", np.zeros(n, dtype=np.int64))
+        if len(self.labels) != n or len(self.work) != n or len(self.proposals) != n:
             raise SahError(f"trace {self.planner} / {self.scenario}: {n} times, {len(self.labels)} labels, "
-                           f"{len(self.work)} work entries")
+                           f"{len(self.work)} work entries, {len(self.proposals)} proposal counts")
 
     @property
     def frames(self) -> int:
@@ -87,14 +93,15 @@ class Trace:
     def to_json(self) -> dict:
         return {"planner": self.planner, "scenario": self.scenario, "scenario_type": self.scenario_type,
                 "dt": self.dt, "wall_ms": [float(v) for v in self.wall_ms], "labels": list(self.labels),
-                "work": list(self.work), "score": None if math.isnan(self.score) else float(self.score),
-                "facts": self.facts}
+                "work": list(self.work), "proposals": [int(v) for v in self.proposals],
+                "score": None if math.isnan(self.score) else float(self.score), "facts": self.facts}
 
     @classmethod
     def from_json(cls, d: dict) -> Trace:
         return cls(planner=str(d["planner"]), scenario=str(d["scenario"]), scenario_type=str(d["scenario_type"]),
                    dt=float(d["dt"]), wall_ms=np.asarray(d["wall_ms"], dtype=np.float64),
                    labels=tuple(str(v) for v in d["labels"]), work=tuple(str(v) for v in d["work"]),
+                   proposals=np.asarray(d["proposals"], dtype=np.int64),
                    score=float("nan") if d.get("score") is None else float(d["score"]), facts=dict(d.get("facts", {})))
 
 
@@ -102,7 +109,8 @@ class Trace:
 def trace_frame(traces: Sequence[Trace]) -> pd.DataFrame:
     """``profile.csv``: one row per frame, traces in the given order (:data:`CSV_COLUMNS`)."""
     parts = [pd.DataFrame({"iteration": np.arange(t.frames), "planner": t.planner, "scenario": t.scenario,
-                           "wall_ms": t.wall_ms, "label": list(t.labels), "work": list(t.work)})
+                           "wall_ms": t.wall_ms, "label": list(t.labels), "work": list(t.work),
+                           "proposals": t.proposals})
              for t in traces]
     if not parts:
         return pd.DataFrame(columns=list(CSV_COLUMNS))
@@ -150,6 +158,24 @@ def summary_markdown(summary: pd.DataFrame) -> str:
                  "-" if math.isnan(act) else f"{100 * act:.2f} %", _fmt(r["score"], ".1f"), _fmt(r["load_1m"], ".1f")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def learning_markdown(traces: Sequence[Trace]) -> str:
+    """SAH-Drive's learning steps (the frames where the diffusion model ran) per trace that has
+    any: how many, their median and slowest time, the proposals sampled (the regulator's N) and
+    their share of the trace's total planning time; empty when no trace has one."""
+    lines = ["| scenario | planner | learning steps | median ms | slowest ms | proposals (min-max) | share of total |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for t in traces:
+        learn = np.array([w == "learning" for w in t.work], dtype=bool)
+        if not learn.any():
+            continue
+        ms, n = t.wall_ms[learn], t.proposals[learn]
+        total = float(t.wall_ms.sum())
+        share = f"{100 * ms.sum() / total:.1f} %" if total > 0 else "-"
+        lines.append(f"| {t.scenario} | {t.planner} | {int(learn.sum())} | {np.median(ms):.1f} | {ms.max():.1f} | "
+                     f"{int(n.min())}-{int(n.max())} | {share} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
 def paper_markdown(summary: pd.DataFrame, types: Mapping[str, str]) -> str:
@@ -478,7 +504,7 @@ class TraceJob:
 
         return config_hash({"planner": self.planner, "observation": self.observation, "controller": self.controller,
                             "max_steps": self.max_steps, "seed": self.seed, "threads": self.threads,
-                            "scenario": self.scenario.id, "digest": digest})
+                            "scenario": self.scenario.id, "digest": digest, "version": TRACE_VERSION})
 
 
 def trace_path(out: Path, planner: str, scenario: str) -> Path:
@@ -536,7 +562,9 @@ def run_trace(job: TraceJob, sc, on_frame: Callable[[int], None] | None = None) 
     labels = tuple(str((rec or {}).get("label") or mode or "") for rec, mode in zip(records, info.modes))
     return Trace(planner=job.name, scenario=sc.id, scenario_type=sc.type, dt=float(sc.dt),
                  wall_ms=np.asarray(info.planner_ms, dtype=np.float64), labels=labels,
-                 work=tuple(_work(rec) for rec in records), score=100.0 * float(metrics["score"]), facts=facts)
+                 work=tuple(_work(rec) for rec in records),
+                 proposals=np.asarray([int((rec or {}).get("n_proposals") or 0) for rec in records], dtype=np.int64),
+                 score=100.0 * float(metrics["score"]), facts=facts)
 
 
 def write_profile(out: Path, traces: Sequence[Trace], facts: dict, activation: pd.DataFrame | None,
@@ -556,6 +584,11 @@ def write_profile(out: Path, traces: Sequence[Trace], facts: dict, activation: p
             "scenario; `activation`: the share of frames whose trajectory came from the learning planner; "
             "`learning steps`: frames where SAH-Drive ran the diffusion model. Per-frame times in `profile.csv`, "
             "the plot in `profile.png`.", "", summary_markdown(summary)]
+    learning = learning_markdown(traces)
+    if learning:
+        text += ["## Learning steps", "", "The calls that ran the diffusion model (with a rule step: SAH-Drive "
+                 "scores both), the proposals the regulator asked for, and their part of the planning time:", "",
+                 learning]
     if paper:
         text += ["## Against the paper", "",
                  "The paper's figures (Sec. 5.4, an i7-14700KF with an RTX 4080S GPU; its scenarios are nuPlan / "
@@ -583,11 +616,13 @@ def write_profile(out: Path, traces: Sequence[Trace], facts: dict, activation: p
 
 
 def run_profile(jobs: Sequence[TraceJob], out: Path, cache: Path, *, resume: bool = True,
-                activation: pd.DataFrame | None = None, notes: Sequence[str] = (),
+                activation: pd.DataFrame | None = None, notes: Sequence[str] = (), config_text: str | None = None,
                 say: Callable[[str], None] = print, console=None) -> str:
     """Run (or reuse) every job's trace in order, then write the three files into ``out``.
 
-    Interrupted, the finished traces stay under ``out/traces`` for the rerun. Returns the Markdown.
+    The scenarios are found (generated when missing) before ``out`` is made, so that an unknown
+    one leaves nothing behind; ``config_text`` becomes ``out/config.yaml``. Interrupted, the
+    finished traces stay under ``out/traces`` for the rerun. Returns the Markdown.
     """
     import torch
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
@@ -595,7 +630,6 @@ def run_profile(jobs: Sequence[TraceJob], out: Path, cache: Path, *, resume: boo
 
     from sah_cli.scenario.io import load_scenario, read_metadata
 
-    out.mkdir(parents=True, exist_ok=True)
     threads = {j.threads for j in jobs}
     if len(threads) != 1:
         raise SahError("every profiled planner must run with the same thread count")
@@ -603,15 +637,15 @@ def run_profile(jobs: Sequence[TraceJob], out: Path, cache: Path, *, resume: boo
     torch.set_num_threads(threads.pop())
     try:
         facts = machine_facts()
-        files: dict[str, Path] = {}
+        # a missing scenario is generated alone (seconds): no bar, so an unknown one prints its error only
+        files = {ref.id: scenario_file(ref, cache) for ref in dict.fromkeys(j.scenario for j in jobs)}
+        digests = {sid: str(read_metadata(p).get("digest")) for sid, p in files.items()}
+        out.mkdir(parents=True, exist_ok=True)
+        if config_text is not None:
+            (out / "config.yaml").write_text(config_text)
         with Progress(TextColumn("[bold]profile[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console,
                       refresh_per_second=2) as bar:
-            for ref in dict.fromkeys(j.scenario for j in jobs):
-                gen = bar.add_task(f"scenario {ref.id}", total=None)
-                files[ref.id] = scenario_file(ref, cache)
-                bar.remove_task(gen)
-            digests = {sid: str(read_metadata(p).get("digest")) for sid, p in files.items()}
             traces: list[Trace] = []
             overall = bar.add_task("traces", total=len(jobs))
             for i, job in enumerate(jobs):
