@@ -189,6 +189,121 @@ def test_mining_keeps_the_worst_per_type_deterministically():
     assert [r["scenario_id"] for r in select_hardest(list(reversed(rows)), keep=2)] == keep
 
 
+def _tiny_mined_list(path, types=("stationary_in_traffic", "starting_left_turn"), per_type=1, **changes):
+    """A hand-made test14-hard list: the first ``per_type`` pool scenarios of ``types``, with their
+    real digests, stamped with the current generator and mining configuration (or ``changes``)."""
+    import json
+
+    from sah_cli.experiments import mining
+
+    entries = [e for e in splits_mod.split_spec("test14-hard-pool", per_type=per_type, types=types).entries()]
+    data = {"split": "test14-hard", "pool": "test14-hard-pool", "pool_per_type": mining.POOL_PER_TYPE,
+            "keep_per_type": mining.KEEP_PER_TYPE, "types": list(types),
+            "generator_version": splits_mod.GENERATOR_VERSION, "mining_version": mining.MINING_VERSION,
+            "miner": {"planner": "pdm_closed"}, "miner_config_hash": mining.miner_config_hash(),
+            "scenarios": [{"id": sid, "type": t, "digest": generate(t, sid, seed).digest, "score": 50.0}
+                          for sid, t, seed in entries]}
+    data.update(changes)
+    path.write_text(json.dumps(data))
+    return data
+
+
+def _listing(args, capsys):
+    from sah_cli.cli.main import main
+
+    rc = main(["scenarios", "--split", "test14-hard", "--format", "csv", *args])
+    out, err = capsys.readouterr()
+    return rc, [line.split(",") for line in out.splitlines()[1:]], err.strip()
+
+
+def test_test14_hard_reads_its_list_and_generates_only_those(tmp_path, monkeypatch, capsys):
+    from sah_cli.experiments import runner
+
+    listed = _tiny_mined_list(tmp_path / "list.json")
+    monkeypatch.setattr(runner, "run_tasks", lambda *a, **k: pytest.fail("the split was mined, not read"))
+    cache = tmp_path / "cache"
+    rc, rows, err = _listing([f"split.list={tmp_path / 'list.json'}", f"cache_dir={cache}",
+                              "split.types=[stationary_in_traffic,starting_left_turn]"], capsys)
+    assert rc == 0, err
+    # in the order of the types asked for, with the listed digests; nothing else generated
+    assert [(r[0], r[5]) for r in rows] == [(s["id"], s["digest"]) for s in listed["scenarios"]]
+    assert sorted(p.name for p in (cache / "test14-hard-pool").glob("*.mcap")) == [
+        "starting_left_turn__000.mcap", "stationary_in_traffic__000.mcap"]
+    # the 14 types by default: this list has two, which is a one-line error naming the command
+    rc, _, err = _listing([f"split.list={tmp_path / 'list.json'}", f"cache_dir={cache}"], capsys)
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "list.json has no " in err and "near_multiple_vehicles" in err
+    assert "sah scenarios --split test14-hard mine=true" in err
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"generator_version": "gen-0"}, "made with generator gen-0, the current one is " + splits_mod.GENERATOR_VERSION),
+    ({"miner_config_hash": "0123456789ab"}, "made with PDM-Closed config hash 0123456789ab"),
+    ({"pool_per_type": 3}, "made with pool size per type 3, the current one is 100"),
+    ({"scenarios": [{"id": "test14-hard-pool/starting_left_turn/000", "type": "starting_left_turn",
+                     "digest": "ffffffffffffffff"}]}, "has ffffffffffffffff (the generator changed"),
+    ({"scenarios": "missing"}, "lacks"),
+])
+def test_a_stale_test14_hard_list_is_a_one_line_error_naming_the_remine(changes, message, tmp_path, capsys):
+    import json
+
+    path = tmp_path / "list.json"
+    data = _tiny_mined_list(path, types=("starting_left_turn",), **changes)
+    if data["scenarios"] == "missing":
+        del data["scenarios"]
+        path.write_text(json.dumps(data))
+    rc, rows, err = _listing([f"split.list={path}", f"cache_dir={tmp_path / 'cache'}",
+                              "split.types=[starting_left_turn]"], capsys)
+    assert rc == 2 and rows == [] and len(err.splitlines()) == 1
+    assert message in err
+    if "lacks" not in message:
+        assert f"re-mine it: sah scenarios --split test14-hard mine=true split.list={path}" in err
+
+
+def test_test14_hard_without_a_list_and_mine_on_another_split(tmp_path, capsys):
+    rc, _, err = _listing([f"split.list={tmp_path / 'none.json'}", f"cache_dir={tmp_path}"], capsys)
+    assert rc == 2 and err == (f"error: test14-hard: no mined list at {tmp_path / 'none.json'}; mine it: "
+                               f"sah scenarios --split test14-hard mine=true split.list={tmp_path / 'none.json'}")
+    from sah_cli.cli.main import main
+
+    assert main(["scenarios", "--split", "val14", "mine=true"]) == 2
+    assert "split val14 is not mined" in capsys.readouterr().err
+
+
+def test_mine_on_a_tiny_pool_writes_the_list_the_split_then_uses(tmp_path, capsys):
+    """mine=true: PDM-Closed on a 2-scenario pool, the worse kept; the split then reads that list."""
+    import json
+
+    from sah_cli.experiments import mining
+    from sah_cli.experiments.runner import read_row
+
+    path, cache = tmp_path / "mined.json", tmp_path / "cache"
+    tiny = [f"split.list={path}", f"cache_dir={cache}", "split.pool_per_type=2", "split.keep_per_type=1",
+            "split.types=[stationary_in_traffic]"]
+    rc, rows, err = _listing(["mine=true", "workers=2", *tiny], capsys)
+    assert rc == 0, err
+    data = json.loads(path.read_text())
+    assert (data["pool_per_type"], data["keep_per_type"], data["generator_version"]) == (2, 1,
+                                                                                        splits_mod.GENERATOR_VERSION)
+    assert data["miner_config_hash"] == mining.miner_config_hash()
+    # the kept scenario is the one PDM-Closed scored worst, by the mining rows stored in the cache
+    h = data["miner_config_hash"]
+    mined = []
+    for sid, _, _ in splits_mod.split_spec("test14-hard-pool", per_type=2, types=("stationary_in_traffic",)).entries():
+        digest = load_scenario(splits_mod.cache_file(cache, sid)).digest
+        mined.append(read_row(cache / "test14-hard" / f"mining-{h}", sid, mining.config_key(h, digest)))
+    worst = min(mined, key=lambda r: (r["score"] if r["status"] == "ok" else 0.0, r["scenario_id"]))
+    assert [s["id"] for s in data["scenarios"]] == [worst["scenario_id"]]
+    assert data["scenarios"][0]["score"] == worst["score"]
+    assert [r[0] for r in rows] == [worst["scenario_id"]]
+    # the split reads the list it wrote (no mining: the rows are there, the list is read)
+    rc, again, err = _listing(tiny, capsys)
+    assert rc == 0 and again == rows
+    # and a list mined on another pool size is not silently used for the full-size split
+    rc, _, err = _listing(tiny[:2] + ["split.types=[stationary_in_traffic]"], capsys)
+    assert rc == 2 and "pool size per type 2, the current one is 100" in err
+
+
 def test_kerbside_obstacle_is_nudged_by_the_expert_and_stops_idm():
     """A car sticking into the kerb lane: the expert log passes it with a nudge, nuPlan's IDM
     planner stops behind it, PDM-Closed passes it on a lateral-offset proposal."""

@@ -72,13 +72,14 @@ def run_simulate(cfg: DictConfig) -> int:
     from sah_cli.experiments.runner import collect_rows, result_columns, run_tasks
     from sah_cli.planners.registry import check_planner
     from sah_cli.reports.tables import markdown_table, write_results, write_summary
-    from sah_cli.scenario.splits import REAL, default_cache_dir, ensure_split, real_split_rows, select_rows, split_spec
+    from sah_cli.experiments.mining import split_rows
+    from sah_cli.scenario.splits import REAL, default_cache_dir, real_split_rows, select_rows, split_spec
 
     validate_run_config(cfg)
     check_planner(OmegaConf.to_container(cfg.planner, resolve=True))
     controller = controller_name(cfg)
     real = cfg.split.name in REAL
-    spec = None if real else split_spec(cfg.split.name, per_type=cfg.split.per_type)
+    spec = None if real else split_spec(cfg.split.name, per_type=cfg.split.per_type, types=cfg.split.get("types"))
     if spec is not None and spec.kind == "training":
         raise SahError(f"split '{spec.name}' is a training log pool; simulate a benchmark split "
                        "(interplan, val14, test14-random, test14-hard, av2)")
@@ -107,7 +108,8 @@ def run_simulate(cfg: DictConfig) -> int:
         with Progress(TextColumn(f"generating {spec.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=err, transient=True) as bar:
             gen = bar.add_task("gen", total=len(spec.entries()))
-            rows = ensure_split(spec, cache, progress=lambda d, t: bar.update(gen, completed=d, total=t))
+            rows = split_rows(spec, cache, cfg.split,
+                              progress=lambda _stage, d, t: bar.update(gen, completed=d, total=t))
     rows = select_rows(rows, cfg.split.limit, None)
     tasks = build_tasks(cfg, rows, cache)
     columns = result_columns()

@@ -3,6 +3,10 @@ and the on-disk cache (one MCAP per scenario, plus an index with the listing col
 
 The cache lives in ``<cache_dir>/<split>/`` and is keyed by :data:`GENERATOR_VERSION`: a cache
 written by another generator version is regenerated, never reused.
+
+A *mined* split (test14-hard) is a list of pool scenarios chosen by simulating a planner; this
+module only generates the scenarios such a list names (:func:`ensure_entries`). Reading, checking
+and re-mining the list is the experiments stage's (``sah_cli/experiments/mining.py``).
 """
 
 from __future__ import annotations
@@ -77,8 +81,9 @@ POOLS: dict[str, SplitSpec] = {
     "boston": SplitSpec("boston", _pool_types("boston"), 92, 700_000, town="boston", kind="training"),
 }
 SPLITS.update(POOLS)
-#: test14-hard: per type the 20 scenarios of the pool that PDM-Closed scores worst (mined once and
-#: cached, see sah_cli/experiments/mining.py); its scenarios keep their pool ids.
+#: test14-hard: per type the 20 scenarios of the pool that PDM-Closed scores worst; the mined list
+#: ships with the package (sah_cli/data/test14_hard.json, see sah_cli/experiments/mining.py) and its
+#: scenarios keep their pool ids.
 MINED = {"test14-hard": SplitSpec("test14-hard", NUPLAN_TYPES, 20, 400_000, kind="mined")}
 NOT_YET: dict[str, str] = {}
 
@@ -207,14 +212,32 @@ def ensure_split(spec: SplitSpec, cache_dir: Path | None = None, workers: int | 
     Missing or stale scenarios are generated in a process pool of ``workers`` (default: the
     available cores). ``progress(done, total)`` is called as scenarios finish.
     """
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     if spec.kind == "mined":
-        from sah_cli.experiments.mining import ensure_mined
+        raise SahError(f"split {spec.name} is a mined list: its rows come from "
+                       "sah_cli.experiments.mining.split_rows, not from the scenario stage")
+    return ensure_entries(spec.name, spec.entries(), cache_dir, town=spec.town, workers=workers, progress=progress)
 
-        return ensure_mined(cache, spec.per_type, workers=workers,
-                            progress=(lambda _stage, d, t: progress(d, t)) if progress else None)
-    entries = spec.entries()
-    rows = _read_index(cache, spec.name)
+
+def pool_entries(pool: str, ids: list[str], per_type: int | None = None) -> list[tuple[str, str, int]]:
+    """(scenario id, type, seed) of the named scenarios of a built-in split (in the order of ``ids``).
+
+    Raises:
+        SahError: an id that is not a scenario of ``pool`` (of its first ``per_type`` per type).
+    """
+    known = {sid: (sid, t, seed) for sid, t, seed in split_spec(pool, per_type=per_type).entries()}
+    bad = [i for i in ids if i not in known]
+    if bad:
+        raise SahError(f"{len(bad)} scenario id(s) are not in split {pool}, e.g. {bad[0]}")
+    return [known[i] for i in ids]
+
+
+def ensure_entries(split_name: str, entries: list[tuple[str, str, int]], cache_dir: Path | None = None,
+                   town: str | None = None, workers: int | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Make sure the scenarios ``entries`` (id, type, seed) of split ``split_name`` are in the cache
+    (``<cache>/<split_name>/``); return their listing rows in the order of ``entries``."""
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    rows = _read_index(cache, split_name)
     todo = [(sid, t, seed) for sid, t, seed in entries if not _valid_cached(cache, sid, rows.get(sid))]
     done = len(entries) - len(todo)
     if progress:
@@ -222,7 +245,7 @@ def ensure_split(spec: SplitSpec, cache_dir: Path | None = None, workers: int | 
     if todo:
         workers = workers or min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                  else (os.cpu_count() or 1))
-        args = [(sid, t, seed, str(cache), spec.town) for sid, t, seed in todo]
+        args = [(sid, t, seed, str(cache), town) for sid, t, seed in todo]
         try:
             if workers <= 1:
                 results: Iterator[dict] = map(_generate_one, args)
@@ -240,7 +263,7 @@ def ensure_split(spec: SplitSpec, cache_dir: Path | None = None, workers: int | 
                             progress(done, len(entries))
         finally:
             # keep what was generated even when interrupted
-            _write_index(cache, spec.name, rows)
+            _write_index(cache, split_name, rows)
     return [rows[sid] for sid, _, _ in entries]
 
 
