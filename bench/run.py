@@ -1,4 +1,5 @@
-"""`make bench`: measure the budgets of DESIGN.md section 5 (SAH-Drive's in :mod:`bench.sah_bench`).
+"""`make bench`: measure the budgets of DESIGN.md section 5 (SAH-Drive's in :mod:`bench.sah_bench`,
+Diffusion-ES's cost per call next to PDM-Closed and SAH-Drive in :mod:`bench.des_bench`).
 
 Writes ``outputs/bench/bench.json`` and prints a table. Each figure is a median (or a single wall
 time where noted) measured in this run, on this machine.
@@ -81,7 +82,7 @@ def bench_simulation(cache: Path) -> dict:
 def bench_render(cache: Path) -> dict:
     """One `sah scenarios --render` PNG (the first interplan scenario, with its logged ego path
     drawn as the driven path), after one warm-up render (font cache etc.)."""
-    from sah_cli.scenario.render import render_scenario
+    from sah_cli.scenario.birdseye import render_scenario
     from sah_cli.scenario.splits import load_split, split_spec
 
     sc = next(iter(load_split(split_spec("interplan"), cache, limit=1, workers=2)))
@@ -115,6 +116,9 @@ def main() -> None:
         from bench.sah_bench import bench_sah
 
         results.update(bench_sah(Path(tmp)))
+        from bench.des_bench import bench_des
+
+        results.update(bench_des(Path(tmp)))
     try:
         from sah_cli.planners.pdm.bench import bench_pdm
     except ImportError:

@@ -12,17 +12,17 @@ from sah_cli.types import SahError
 #: SAH-Drive and its ablations (conf/planner/sah_*.yaml compose sah_drive.yaml).
 SAH_VARIANTS = ("sah_drive", "sah_rule_only", "sah_learning_only", "sah_score_rule", "sah_scenario_rule",
                 "sah_neuron_only")
-PLANNERS = ("log_replay", "idm", "pdm_closed", *SAH_VARIANTS, "diffusion_es")
-PENDING = {
-    "diffusion_es": "the Diffusion-ES baseline issue",
-}
+#: Diffusion-ES, the faithful search budget and the measured fast one (conf/planner/diffusion_es*.yaml).
+DES_VARIANTS = ("diffusion_es", "diffusion_es_fast")
+PLANNERS = ("log_replay", "idm", "pdm_closed", *SAH_VARIANTS, *DES_VARIANTS)
+PENDING: dict[str, str] = {}
 
 
 def stores_commands(cfg: dict) -> bool:
     """Whether the planner's trajectories carry LQR commands (what ``command_replay`` plays)."""
     if cfg.get("name") == "gate":
-        return cfg.get("inner") in SAH_VARIANTS
-    return cfg.get("name") in SAH_VARIANTS
+        return cfg.get("inner") in SAH_VARIANTS + DES_VARIANTS
+    return cfg.get("name") in SAH_VARIANTS + DES_VARIANTS
 
 
 def default_controller(cfg: dict) -> str:
@@ -103,6 +103,10 @@ def build_planner(cfg: dict, scenario: Scenario | None):
             from sah_cli.planners.hybrid.planner import build_sah_planner
 
             return build_sah_planner(cfg)
+        if name in DES_VARIANTS:
+            from sah_cli.planners.diffusion_es.planner import build_des_planner
+
+            return build_des_planner(cfg)
     except (TypeError, ValueError) as exc:
         raise SahError(f"planner {name}: {exc}") from None
     raise AssertionError(name)

@@ -192,3 +192,62 @@ def finite_mask(poses: TensorOrArray) -> npt.NDArray[np.bool_]:
         poses = poses.detach().cpu().numpy()
     p = np.asarray(poses)
     return np.isfinite(p.reshape(p.shape[0], -1)).all(axis=1)
+
+
+def denoise_from(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray, x: torch.Tensor,
+                 timesteps: list[int], eta: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
+    """DDIM from a noisy batch ``x`` ``[N, 16, 3]`` at ``timesteps[0]`` down the descending ``timesteps``
+    to the clean sample (the last step lands on t = -1).
+
+    Same loop as :func:`sample_actions` from a given starting point; no gradients, the model's
+    mode is restored.
+    """
+    if not timesteps or any(b >= a for a, b in zip(timesteps, timesteps[1:])) or timesteps[0] >= schedule.T \
+            or timesteps[-1] < 0:
+        raise ValueError(f"timesteps must be strictly descending within [0, {schedule.T}), got {timesteps}")
+    if model.cfg.T != schedule.T:
+        raise ValueError(f"model T = {model.cfg.T} differs from schedule T = {schedule.T}")
+    n = x.shape[0]
+    device = next(model.parameters()).device
+    hist, _ = _as_tensor(history)
+    hist = _batch(hist.to(device=device, dtype=torch.float32), n, 3, "history")
+    x = x.to(device=device, dtype=torch.float32)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for i, t in enumerate(timesteps):
+                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+                eps = model(hist, x, torch.full((n,), t, dtype=torch.long, device=device))
+                x = schedule.ddim_step(x, eps, t, t_prev, eta=eta, generator=generator).prev_sample
+    finally:
+        model.train(was_training)
+    return x
+
+
+def truncated_timesteps(k: int, stride: int = 1) -> list[int]:
+    """The last ``k`` DDIM timesteps, ``stride`` training steps apart: [k stride - 1, ..., stride - 1].
+
+    ``stride = 1`` is Diffusion-ES's mutation (the tail k - 1, ..., 0 of the full 100-step grid).
+    """
+    if k < 1 or stride < 1:
+        raise ValueError(f"k and stride must be >= 1, got k = {k}, stride = {stride}")
+    return [(k - i) * stride - 1 for i in range(k)]
+
+
+def renoise_denoise(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray,
+                    actions: torch.Tensor, k: int, stride: int = 1, eta: float = 0.0,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """Diffusion-ES's truncated mutation of clean action samples ``[N, 16, 3]``.
+
+    Forward-noise to t = k stride - 1 (q(x_t | x_0) with noise from ``generator``), then denoise
+    with the ``k`` DDIM steps of :func:`truncated_timesteps` back to a clean sample.
+    """
+    ts = truncated_timesteps(k, stride)
+    if ts[0] >= schedule.T:
+        raise ValueError(f"k * stride = {k * stride} exceeds the schedule's T = {schedule.T}")
+    x0 = actions.to(torch.float32)
+    noise_device = generator.device if generator is not None else x0.device
+    eps = torch.randn(x0.shape, generator=generator, device=noise_device).to(x0.device)
+    xt = schedule.add_noise(x0, eps, ts[0])
+    return denoise_from(model, schedule, history, xt, ts, eta=eta, generator=generator)
