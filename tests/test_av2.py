@@ -33,7 +33,7 @@ from sah_cli.scenario.av2 import (
     route_roadblocks,
 )
 from sah_cli.geometry import polyline_headings, resample_polyline
-from sah_cli.scenario.render import render_scenario
+from sah_cli.scenario.birdseye import render_scenario
 from sah_cli.scenario.scenario import HISTORY_STEPS
 from sah_cli.types import AgentType, Behavior, LaneType, SahError, StateIdx, TurnKind
 

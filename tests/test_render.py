@@ -14,7 +14,8 @@ from matplotlib.colors import to_rgb
 from sah_cli.geometry import box_corners, offset_polyline, resample_polyline
 from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
 from sah_cli.scenario import render
-from sah_cli.scenario.render import EGO, render_many, render_scenario, scenario_figure
+from sah_cli.scenario.birdseye import render_many, render_scenario, scenario_figure
+from sah_cli.scenario.render import EGO
 from sah_cli.scenario.scenario import DT, HISTORY_STEPS, AgentTracks, Scenario
 from sah_cli.types import EGO_STATE_DIM, AgentType, Behavior, LightState, SahError, StateIdx, TurnKind
 

@@ -421,7 +421,7 @@ def test_render_centres_on_the_first_at_fault_collision(sim, tmp_path, monkeypat
     hits = find_collisions(crash)
     assert hits and hits[0].agent_id == 999 and hits[0].at_fault and hits[0].step <= k
     seen = {}
-    import sah_cli.scenario.render as render
+    import sah_cli.scenario.birdseye as render
 
     real = render.render_scenario
 

@@ -938,7 +938,7 @@ def render_sim_run(scenario: Scenario, run_or_log, path: Path, *, step: int | No
     Raises:
         SahError: ``step`` out of range, or the run does not belong to the scenario.
     """
-    from sah_cli.scenario.render import render_scenario
+    from sah_cli.scenario.birdseye import render_scenario
 
     info = None
     if isinstance(run_or_log, tuple):
