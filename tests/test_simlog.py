@@ -16,12 +16,11 @@ from sah_cli.sim import simlog
 from sah_cli.sim.controllers import build_controller
 from sah_cli.sim.loop import RunInfo, run_scenario
 from sah_cli.sim.observations import build_observation
+from sah_cli.sim.runview import find_collisions, render_sim_run
 from sah_cli.sim.simlog import (
     LOG_EPOCH_NS,
     SimLog,
-    find_collisions,
     read_sim_log,
-    render_sim_run,
     write_sim_log,
 )
 from sah_cli.sim.types import PACIFICA, AgentHistory, SimRun, Trajectory
