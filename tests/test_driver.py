@@ -6,7 +6,9 @@ import numpy as np
 
 from sah_cli.geometry import box_corners, boxes_overlap
 from sah_cli.map.model import Lane, LightProgram, RoadMap, Roadblock
-from sah_cli.scenario.driver import PACIFICA, DriverParams, StaticSpec, VehicleSpec, idm_accel, simulate
+from sah_cli.scenario.actors import PACIFICA, DriverParams, StaticSpec, VehicleSpec
+from sah_cli.scenario.driver import simulate
+from sah_cli.scenario.longitudinal import idm_accel
 from sah_cli.types import AgentType, LightState, StateIdx, TurnKind
 
 

@@ -12,7 +12,7 @@ import shapely
 from sah_cli.geometry import Array, box_corners, boxes_overlap, project_points
 from sah_cli.map.model import LightProgram, RoadMap
 from sah_cli.map.towns import build_town
-from sah_cli.scenario.driver import (
+from sah_cli.scenario.actors import (
     CENTER_FRAC,
     PACIFICA,
     BypassSpec,
@@ -21,8 +21,8 @@ from sah_cli.scenario.driver import (
     VehicleSpec,
     WorldLog,
     sample_driver,
-    simulate,
 )
+from sah_cli.scenario.driver import simulate
 from sah_cli.scenario.paths import build_path, follow_route, random_route
 from sah_cli.scenario.scenario import DT, HISTORY_STEPS, AgentTracks, Scenario
 from sah_cli.types import AgentType, Behavior, LightState, StateIdx, TurnKind

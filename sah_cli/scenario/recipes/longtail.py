@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from sah_cli.geometry import box_corners, project_points
-from sah_cli.scenario.driver import BypassSpec, PedestrianSpec, StaticSpec
+from sah_cli.scenario.actors import BypassSpec, PedestrianSpec, StaticSpec
 from sah_cli.scenario.paths import follow_route
 from sah_cli.scenario.recipes.common import (
     Plan,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sah_cli.scenario.driver import PedestrianSpec, StaticSpec, VehicleSpec, sample_driver
+from sah_cli.scenario.actors import PedestrianSpec, StaticSpec, VehicleSpec, sample_driver
 from sah_cli.scenario.recipes.common import (
     Plan,
     RecipeRejected,
