@@ -9,7 +9,8 @@ import pytest
 from sah_cli.geometry import box_corners, boxes_overlap
 from sah_cli.map.model import Lane, RoadMap, Roadblock
 from sah_cli.scenario.scenario import HISTORY_STEPS, AgentTracks, Scenario
-from sah_cli.sim.observations import IDMConfig, build_observation, ego_box, idm_acceleration
+from sah_cli.sim.idm import IDMConfig, ego_box, idm_acceleration
+from sah_cli.sim.observations import build_observation
 from sah_cli.sim.types import PACIFICA
 from sah_cli.types import EGO_STATE_DIM, AgentType, Behavior, LightState, StateIdx
 

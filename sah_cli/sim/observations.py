@@ -24,17 +24,26 @@ per-agent oriented-box prefilter keeps the candidate pairs few.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import shapely
 
 from sah_cli.geometry import Array, box_corners, project_points, wrap_angle
-from sah_cli.map.model import RoadMap
 from sah_cli.scenario.paths import LanePath, build_path, follow_route
 from sah_cli.scenario.scenario import HISTORY_STEPS, Scenario
-from sah_cli.sim.types import PACIFICA, AgentFrame, VehicleParameters
+from sah_cli.sim.agent_paths import AgentPaths
+from sah_cli.sim.idm import (
+    EgoGeometry,
+    IDMConfig,
+    box_outline,
+    candidate_pairs,
+    idm_acceleration,
+    lead_search,
+    oriented_boxes,
+    overlap_one_many,
+)
+from sah_cli.sim.types import AgentFrame
 from sah_cli.types import AgentType, Behavior, LaneType, LightState, StateIdx
 
 
@@ -53,196 +62,6 @@ class Observation(Protocol):
     def observe(self) -> AgentFrame: ...
 
     def advance(self, ego_state: np.ndarray, light_states: dict[int, int]) -> None: ...
-
-
-@dataclass(frozen=True)
-class IDMConfig:
-    """IDM agent parameters (nuPlan ``idm_agents_observation.yaml``) and this module's search settings."""
-
-    target_velocity: float = 10.0  # desired speed where the lane has no limit [m/s]
-    min_gap: float = 1.0  # IDM s0 [m]
-    headway: float = 1.5  # IDM T [s]
-    accel_max: float = 1.0  # IDM a, also the upper acceleration clip [m/s^2]
-    decel_max: float = 2.0  # IDM b, also the lower acceleration clip [m/s^2]
-    exponent: float = 4.0  # IDM delta
-    radius: float = 100.0  # agents farther than this from the ego are removed for good [m]
-    lookahead: float = 80.0  # lead search range ahead of the front bumper [m]
-    path_spacing: float = 1.0  # resampling of the agent paths [m]
-    min_path_ahead: float = 20.0  # extend a path once less than lookahead + this remains [m]
-    expanded_horizon: float = 3.0  # interPlan's ego_expanded constant-velocity horizon [s]
-
-
-# ---------------------------------------------------------------------------- kernels
-def idm_acceleration(v: Array, v_target: Array, gap: Array, v_lead: Array, cfg: IDMConfig) -> Array:
-    """IDM acceleration (Treiber et al. 2000), clipped to ``[-decel_max, accel_max]``.
-
-    Args:
-        v, v_target, gap, v_lead: ``[N]`` speed [m/s], desired speed [m/s], bumper-to-bumper gap
-            to the lead (``inf``: free road) [m] and the lead's speed along the path [m/s].
-    Returns:
-        ``[N]`` acceleration [m/s^2].
-    """
-    a, b = cfg.accel_max, cfg.decel_max
-    # s* = s0 + max(0, v T + v dv / (2 sqrt(a b)))
-    s_star = cfg.min_gap + np.maximum(v * cfg.headway + v * (v - v_lead) / (2.0 * np.sqrt(a * b)), 0.0)
-    free = (v / np.maximum(v_target, 0.1)) ** cfg.exponent
-    interaction = (s_star / np.maximum(gap, 1e-3)) ** 2
-    return np.clip(a * (1.0 - free - interaction), -b, a)
-
-
-def candidate_pairs(win_x: Array, win_y: Array, centres: Array, radii: Array, half_width: Array,
-                    stride: int = 8) -> np.ndarray:
-    """Coarse prefilter: objects whose centre lies near the oriented bounding box of a path window.
-
-    The box is the extent of every ``stride``-th window vertex in the frame of the window chord;
-    the margin covers the object radius, the agent half width and the sampling.
-
-    Args:
-        win_x, win_y: ``[N, K]`` window points of every agent path.
-        centres: ``[M, 2]`` object centres; radii: ``[M]`` their enclosing radii [m].
-        half_width: ``[N]`` agent half widths [m].
-    Returns:
-        ``[N, M]`` bool, True where object ``m`` may touch the corridor of agent ``n``.
-    """
-    k = win_x.shape[1]
-    sub = np.r_[0:k - 1:stride, k - 1]
-    sx, sy = win_x[:, sub], win_y[:, sub]
-    x0, y0 = sx[:, :1], sy[:, :1]
-    ux, uy = sx[:, -1:] - x0, sy[:, -1:] - y0
-    norm = np.hypot(ux, uy)
-    # a window shorter than a metre (at the path end) keeps an axis-aligned frame
-    long = norm > 1.0
-    ux = np.where(long, ux / np.maximum(norm, 1e-9), 1.0)
-    uy = np.where(long, uy / np.maximum(norm, 1e-9), 0.0)
-    dx, dy = sx - x0, sy - y0
-    along, across = dx * ux + dy * uy, dy * ux - dx * uy  # Shape: (N, K / stride)
-    dx, dy = centres[None, :, 0] - x0, centres[None, :, 1] - y0
-    a, c = dx * ux + dy * uy, dy * ux - dx * uy  # Shape: (N, M)
-    m = radii[None, :] + (half_width[:, None] + 0.5 + 0.15 * stride)
-    return ((a >= along.min(1, keepdims=True) - m) & (a <= along.max(1, keepdims=True) + m)
-            & (c >= across.min(1, keepdims=True) - m) & (c <= across.max(1, keepdims=True) + m))
-
-
-def lead_search(win_x: Array, win_y: Array, win_tx: Array, win_ty: Array, win_s: Array, spacing: float,
-                s_front: Array, half_width: Array, points: Array, velocity: Array, candidate: np.ndarray,
-                lookahead: float, stride: int = 4) -> tuple[Array, Array, np.ndarray]:
-    """Nearest object in each agent's corridor (its path ahead buffered by half its width).
-
-    Every candidate object's points are put in path coordinates (arc length, lateral) by
-    linearising the path at the (``stride``-subsampled) vertex nearest to the object centre, then
-    once more at each point's own vertex; the object occupies the resulting (s, lateral) rectangle.
-
-    Args:
-        win_x, win_y, win_tx, win_ty, win_s: ``[N, K]`` window vertices, unit tangents and arc
-            lengths (uniform ``spacing``, the last vertex repeated past the path end).
-        s_front: ``[N]`` front-bumper arc length; half_width: ``[N]`` [m].
-        points: ``[M, P, 2]`` object outline points; velocity: ``[M, 2]`` global velocities.
-        candidate: ``[N, M]`` pairs to test.
-    Returns:
-        (gap ``[N]`` [m] (``inf``: none), lead speed along the path ``[N]`` [m/s], lead object
-        index ``[N]`` (-1: none)).
-    """
-    n, m = candidate.shape
-    gap = np.full(n, np.inf)
-    ii, jj = np.nonzero(candidate)
-    if len(ii) == 0:
-        return gap, np.zeros(n), np.full(n, -1, np.int64)
-    pts = points[jj]  # Shape: (Q, P, 2)
-    px, py = pts[..., 0], pts[..., 1]
-    cx, cy = px.mean(1), py.mean(1)
-    wx, wy = win_x[ii, ::stride], win_y[ii, ::stride]  # Shape: (Q, K / stride)
-    k = np.argmin((wx - cx[:, None]) ** 2 + (wy - cy[:, None]) ** 2, axis=1) * stride
-    tx, ty = win_tx[ii, k], win_ty[ii, k]
-    s = (win_s[ii, k][:, None] + (px - win_x[ii, k][:, None]) * tx[:, None]
-         + (py - win_y[ii, k][:, None]) * ty[:, None])
-    # second pass: each point linearised at its own nearest vertex
-    kp = np.clip(np.rint((s - win_s[ii, :1]) / spacing), 0, win_x.shape[1] - 1).astype(np.int64)
-    r = ii[:, None]
-    ox, oy, otx, oty = win_x[r, kp], win_y[r, kp], win_tx[r, kp], win_ty[r, kp]
-    s = win_s[r, kp] + (px - ox) * otx + (py - oy) * oty
-    lat = (py - oy) * otx - (px - ox) * oty
-    s_min = s.min(1)
-    sf, hw = s_front[ii], half_width[ii]
-    hit = (s.max(1) > sf) & (lat.max(1) >= -hw) & (lat.min(1) <= hw) & (s_min < sf + lookahead)
-    if not hit.any():
-        return gap, np.zeros(n), np.full(n, -1, np.int64)
-    ii, jj, g = ii[hit], jj[hit], np.maximum(s_min[hit] - sf[hit], 0.0)
-    v = velocity[jj, 0] * tx[hit] + velocity[jj, 1] * ty[hit]
-    # per agent, the hit with the smallest gap
-    order = np.lexsort((g, ii))
-    first = order[np.r_[True, ii[order][1:] != ii[order][:-1]]]
-    gap[ii[first]] = g[first]
-    v_lead = np.zeros(n)
-    v_lead[ii[first]] = v[first]
-    lead = np.full(n, -1, np.int64)
-    lead[ii[first]] = jj[first]
-    return gap, v_lead, lead
-
-
-_LON = np.array([1.0, 1.0, -1.0, -1.0])  # corner order of geometry.box_corners: FL, FR, RR, RL
-_LAT = np.array([1.0, -1.0, -1.0, 1.0])
-
-
-def _boxes(x: Array, y: Array, c: Array, s: Array, half_length: Array, half_width: Array) -> Array:
-    """``[N, 4, 2]`` box corners from centres, heading cosines/sines and half sizes ``[N]``."""
-    lon, lat = half_length[:, None] * _LON, half_width[:, None] * _LAT
-    out = np.empty((len(x), 4, 2))
-    out[..., 0] = x[:, None] + c[:, None] * lon - s[:, None] * lat
-    out[..., 1] = y[:, None] + s[:, None] * lon + c[:, None] * lat
-    return out
-
-
-def _overlap_one_many(a: Array, b: Array) -> np.ndarray:
-    """Separating-axis test of one rectangle ``[4, 2]`` against many ``[N, 4, 2]`` -> ``[N]``."""
-    out = np.ones(len(b), bool)
-    for axis in (a[1] - a[0], a[3] - a[0]):
-        pa, pb = a @ axis, b @ axis
-        out &= ~((pa.max() < pb.min(1)) | (pb.max(1) < pa.min()))
-    for e in (b[:, 1] - b[:, 0], b[:, 3] - b[:, 0]):
-        pa = a[None, :, 0] * e[:, None, 0] + a[None, :, 1] * e[:, None, 1]
-        pb = b[..., 0] * e[:, None, 0] + b[..., 1] * e[:, None, 1]
-        out &= ~((pa.max(1) < pb.min(1)) | (pb.max(1) < pa.min(1)))
-    return out
-
-
-@dataclass(frozen=True)
-class _Ego:
-    """The ego's geometry at one step: box centre, heading, corners, speed and global velocity."""
-
-    cx: float
-    cy: float
-    c: float
-    s: float
-    corners: Array  # [4, 2]
-    speed: float  # longitudinal [m/s]
-    velocity: Array  # [2] global [m/s]
-
-    @staticmethod
-    def of(state: Array, params: VehicleParameters = PACIFICA) -> _Ego:
-        yaw = float(state[StateIdx.YAW])
-        c, s = np.cos(yaw), np.sin(yaw)
-        d = params.rear_axle_to_center
-        cx, cy = float(state[StateIdx.X]) + d * c, float(state[StateIdx.Y]) + d * s
-        vx, vy = float(state[StateIdx.VX]), float(state[StateIdx.VY])
-        corners = _boxes(np.array([cx]), np.array([cy]), np.array([c]), np.array([s]),
-                         np.array([params.length / 2.0]), np.array([params.width / 2.0]))[0]
-        return _Ego(cx, cy, c, s, corners, vx, np.array([c * vx - s * vy, s * vx + c * vy]))
-
-    def stretched(self, extra: float, params: VehicleParameters = PACIFICA) -> Array:
-        """``[4, 2]`` corners of the box stretched forward by ``extra`` metres (rear bumper fixed)."""
-        h = extra / 2.0
-        return _boxes(np.array([self.cx + h * self.c]), np.array([self.cy + h * self.s]), np.array([self.c]),
-                      np.array([self.s]), np.array([params.length / 2.0 + h]), np.array([params.width / 2.0]))[0]
-
-
-def ego_box(ego_state: Array, params: VehicleParameters = PACIFICA) -> Array:
-    """``[4, 2]`` corners of the ego box from a rear-axle state ``[S]``."""
-    return _Ego.of(np.asarray(ego_state, dtype=np.float64), params).corners
-
-
-def _outline(corners: Array) -> Array:
-    """``[..., 4, 2]`` corners -> ``[..., 6, 2]`` outline points (the two front corners repeated)."""
-    return np.concatenate([corners, corners[..., :2, :]], axis=-2)
 
 
 # ---------------------------------------------------------------------------- log replay
@@ -295,7 +114,7 @@ class _OpenLoop:
         self.states, self.valid = ag.states[rows], ag.valid[rows]
         # Shape: (R, T, 6, 2) outline points of every replayed object at every log step.
         st = self.states
-        self.outline = _outline(box_corners(st[..., 0], st[..., 1], st[..., 2], self.size[:, None, 0],
+        self.outline = box_outline(box_corners(st[..., 0], st[..., 1], st[..., 2], self.size[:, None, 0],
                                             self.size[:, None, 1]))
         # scripted pedestrians
         self.p_ids, self.p_types, self.p_size = ag.ids[scripted], ag.types[scripted], ag.size[scripted]
@@ -344,7 +163,7 @@ class _OpenLoop:
             types = np.concatenate([types, self.p_types[vis]])
             size = np.concatenate([size, self.p_size[vis]])
             states = np.concatenate([states, ps[vis]])
-            outline = np.concatenate([outline, _outline(pc)])
+            outline = np.concatenate([outline, box_outline(pc)])
         self._cache_k, self._cache = self.iteration, (ids, types, size, states, outline)
         return self._cache
 
@@ -373,155 +192,6 @@ class _OpenLoop:
                 # progress, which trails the logged rear axle by about one step, so this matches the log.
                 self.p_started[np.flatnonzero(waiting)[close]] = float(self.iteration + 1)
         self.iteration += 1
-
-
-# ---------------------------------------------------------------------------- agent paths
-class _Paths:
-    """Per-agent lane paths resampled at ``spacing``, padded into ``[N, capacity]`` arrays."""
-
-    def __init__(self, road_map: RoadMap, n: int, spacing: float, cfg: IDMConfig,
-                 group_col: dict[int, int]) -> None:
-        self.map = road_map
-        self.ds = spacing
-        self.cfg = cfg
-        self.group_col = group_col
-        self.lanes: list[list[int]] = [[] for _ in range(n)]
-        self.preferred: list[list[int]] = [[] for _ in range(n)]
-        cap = 64
-        self.x, self.y = np.zeros((n, cap)), np.zeros((n, cap))
-        self.tx, self.ty = np.ones((n, cap)), np.zeros((n, cap))
-        self.vlim = np.full((n, cap), cfg.target_velocity)
-        self.lane = np.zeros((n, cap), np.int64)
-        self.roadblock = np.zeros((n, cap), np.int64)
-        self.npts = np.full(n, 2, np.int64)
-        self.length = np.full(n, spacing)
-        self.stop_s = np.full((n, 1), np.inf)
-        self.stop_col = np.full((n, 1), -1, np.int64)
-        self.dead_end = np.zeros(n, bool)
-        self._curv: dict[int, float] = {}
-
-    @property
-    def capacity(self) -> int:
-        return self.x.shape[1]
-
-    def _grow(self, cap: int) -> None:
-        def pad(a: np.ndarray, fill) -> np.ndarray:
-            out = np.full((a.shape[0], cap), fill, dtype=a.dtype)
-            out[:, : a.shape[1]] = a
-            return out
-
-        self.x, self.y = pad(self.x, 0.0), pad(self.y, 0.0)
-        self.tx, self.ty = pad(self.tx, 1.0), pad(self.ty, 0.0)
-        self.vlim = pad(self.vlim, self.cfg.target_velocity)
-        self.lane, self.roadblock = pad(self.lane, 0), pad(self.roadblock, 0)
-
-    def set_lanes(self, i: int, lanes: list[int]) -> None:
-        """Rebuild the path row ``i`` from a lane sequence (arc length 0 = start of ``lanes[0]``)."""
-        self.lanes[i] = list(lanes)
-        path = build_path(self.map, lanes, "exit", lookback=0.0)
-        n = max(int(np.floor(path.length / self.ds)) + 1, 2)
-        q = np.arange(n) * self.ds
-        x, y = np.interp(q, path.s, path.xy[:, 0]), np.interp(q, path.s, path.xy[:, 1])
-        hu = np.interp(q, path.s, path.heading_unwrapped)
-        seg = np.clip(np.searchsorted(path.s, q, side="right") - 1, 0, len(path.s) - 1)
-        lane_ids = np.asarray(path.lanes, np.int64)[path.lane_pos[seg]]
-        if n > self.capacity:
-            self._grow(max(n, 2 * self.capacity))
-        self.x[i, :n], self.y[i, :n] = x, y
-        self.tx[i, :n], self.ty[i, :n] = np.cos(hu), np.sin(hu)
-        limit = np.array([self.map.lanes[lid].speed_limit for lid in path.lanes])
-        limit = np.where(np.isfinite(limit) & (limit > 0), limit, self.cfg.target_velocity)
-        self.vlim[i, :n] = limit[path.lane_pos[seg]]
-        self.lane[i, :n] = lane_ids
-        self.roadblock[i, :n] = [self.map.lanes[lid].roadblock for lid in lane_ids]
-        # pad the tail with the last point so that clipped gathers stay on the path end
-        for arr in (self.x, self.y, self.tx, self.ty, self.vlim, self.lane, self.roadblock):
-            arr[i, n:] = arr[i, n - 1]
-        self.npts[i] = n
-        self.length[i] = (n - 1) * self.ds
-        stops = [(path.lane_start[lid], self.group_col[self.map.lanes[lid].light_group]) for lid in path.lanes
-                 if self.map.lanes[lid].light_group in self.group_col]
-        if len(stops) > self.stop_s.shape[1]:
-            extra = len(stops) - self.stop_s.shape[1]
-            self.stop_s = np.pad(self.stop_s, ((0, 0), (0, extra)), constant_values=np.inf)
-            self.stop_col = np.pad(self.stop_col, ((0, 0), (0, extra)), constant_values=-1)
-        self.stop_s[i], self.stop_col[i] = np.inf, -1
-        for c, (s0, col) in enumerate(stops):
-            self.stop_s[i, c], self.stop_col[i, c] = s0, col
-
-    def _curvature(self, lid: int) -> float:
-        """Mean absolute curvature of a lane (total heading change / length) [1/m]."""
-        if lid not in self._curv:
-            lane = self.map.lanes[lid]
-            self._curv[lid] = abs(float(wrap_angle(lane.headings[-1] - lane.headings[0]))) / max(lane.length, 1.0)
-        return self._curv[lid]
-
-    def next_lane(self, i: int, lanes: list[int], lights: dict[int, int]) -> int | None:
-        """The successor to append after ``lanes``: agent ``i``'s logged route first, else nuPlan's
-        rule (lowest curvature among unsignalised and green connectors; any successor if all are red)."""
-        succ = [s for s in self.map.lanes[lanes[-1]].successors
-                if s in self.map.lanes and s not in lanes and self.map.lanes[s].lane_type != LaneType.BIKE]
-        if not succ:
-            return None
-        pref = [p for p in self.preferred[i] if p not in lanes and p in self.map.lanes]
-        for p in pref:
-            if p in succ:
-                return p
-        pref_rb = {self.map.lanes[p].roadblock for p in pref}
-        same_rb = [s for s in succ if self.map.lanes[s].roadblock in pref_rb]
-        if same_rb:
-            return same_rb[0]
-
-        def allowed(lid: int) -> bool:
-            g = self.map.lanes[lid].light_group
-            return g is None or lights.get(g, LightState.UNKNOWN) == LightState.GREEN
-
-        options = [s for s in succ if allowed(s)] or succ
-        return min(options, key=lambda s: (self._curvature(s), s))
-
-    def extend(self, i: int, min_length: float, lights: dict[int, int]) -> None:
-        """Append successors until the path is at least ``min_length`` long (or marks a dead end)."""
-        lanes = list(self.lanes[i])
-        total = sum(self.map.lanes[lid].length for lid in lanes)
-        changed = False
-        while total < min_length:
-            nxt = self.next_lane(i, lanes, lights)
-            if nxt is None:
-                self.dead_end[i] = True
-                break
-            lanes.append(nxt)
-            total += self.map.lanes[nxt].length
-            changed = True
-        if changed:
-            self.set_lanes(i, lanes)
-
-    # ------------------------------------------------------------------ batched queries
-    def flat(self, idx: np.ndarray) -> np.ndarray:
-        """Flat indices into the ``[N, capacity]`` arrays of per-agent vertex indices ``[N, ...]``."""
-        rows = np.arange(len(self.npts)) * self.capacity
-        return rows.reshape((-1,) + (1,) * (idx.ndim - 1)) + idx
-
-    def pose(self, s: Array) -> tuple[Array, Array, Array, Array, np.ndarray]:
-        """(x, y, unit tangent x, y, nearest vertex) ``[N]`` at arc lengths ``s`` ``[N]`` (clipped)."""
-        f = np.clip(s / self.ds, 0.0, self.npts - 1.0)
-        k = np.minimum(f.astype(np.int64), self.npts - 2)
-        u = f - k
-        flat = self.flat(k)
-        x0, y0 = self.x.take(flat), self.y.take(flat)
-        x = x0 + (self.x.take(flat + 1) - x0) * u
-        y = y0 + (self.y.take(flat + 1) - y0) * u
-        tx0, ty0 = self.tx.take(flat), self.ty.take(flat)
-        tx = tx0 + (self.tx.take(flat + 1) - tx0) * u
-        ty = ty0 + (self.ty.take(flat + 1) - ty0) * u
-        norm = np.maximum(np.hypot(tx, ty), 1e-9)
-        return x, y, tx / norm, ty / norm, k + (u > 0.5)
-
-    def window(self, s_start: Array, k: int) -> tuple[Array, Array, Array, Array, Array]:
-        """``k`` vertices from ``s_start`` ``[N]`` on (the path end repeated): x, y, tx, ty, s ``[N, k]``."""
-        k0 = np.maximum(np.floor(s_start / self.ds).astype(np.int64), 0)
-        idx = np.minimum(k0[:, None] + np.arange(k), (self.npts - 1)[:, None])
-        flat = self.flat(idx)
-        return self.x.take(flat), self.y.take(flat), self.tx.take(flat), self.ty.take(flat), idx * self.ds
 
 
 # ---------------------------------------------------------------------------- IDM agents
@@ -557,7 +227,7 @@ class IDMObservation:
         self._rng = np.random.default_rng([int(scenario.seed if self.seed is None else self.seed), 0x1D])
         self._groups = [int(g) for g in scenario.light_groups]
         t0 = HISTORY_STEPS
-        ego0 = _Ego.of(scenario.ego[t0])
+        ego0 = EgoGeometry.of(scenario.ego[t0])
         lights0 = scenario.light_state_at(t0)
 
         # 1. Who is what: parked vehicles, IDM candidates, replayed objects, scripted pedestrians.
@@ -568,7 +238,7 @@ class IDMObservation:
         fr = np.flatnonzero(frozen)
         self._f_ids, self._f_size = ag.ids[fr], ag.size[fr]
         self._f_states = np.column_stack([ag.states[fr, t0, :3], np.zeros((len(fr), 2))])
-        self._f_outline = _outline(box_corners(*self._f_states[:, :3].T, self._f_size[:, 0], self._f_size[:, 1]))
+        self._f_outline = box_outline(box_corners(*self._f_states[:, :3].T, self._f_size[:, 0], self._f_size[:, 1]))
         self._f_alive = np.ones(len(fr), bool)
 
         # 2. Snap the moving vehicles onto the lane closest in heading; unsnappable ones are replayed.
@@ -586,7 +256,7 @@ class IDMObservation:
         rows = np.array([r for r, _ in snapped], np.int64)
         self._ids, self._size = ag.ids[rows], ag.size[rows].reshape(n, 3)
         self._half_length, self._half_width = self._size[:, 0] / 2.0, self._size[:, 1] / 2.0
-        self._paths = _Paths(self._map, n, cfg.path_spacing, cfg, {g: k for k, g in enumerate(self._groups)})
+        self._paths = AgentPaths(self._map, n, cfg.path_spacing, cfg, {g: k for k, g in enumerate(self._groups)})
         self._s, self._v = np.zeros(n), np.zeros(n)
         for i, (row, lane) in enumerate(snapped):
             logged = list(ag.lanes[row])
@@ -631,14 +301,14 @@ class IDMObservation:
         """``[N]`` path length an agent needs ahead of its centre [m]."""
         return self.cfg.lookahead + self.cfg.min_path_ahead + self._half_length
 
-    def _drop_overlapping(self, ego: _Ego) -> None:
+    def _drop_overlapping(self, ego: EgoGeometry) -> None:
         """Agents whose snapped box overlaps the ego, a replayed object, a parked vehicle or an
         earlier agent are dropped (nuPlan's IDM agent builder)."""
         corners = self._corners()
         fixed = np.concatenate([ego.corners[None], self._f_outline[:, :4], self._open.current()[4][:, :4]])
         for i in range(len(self._ids)):
             others = np.concatenate([fixed, corners[:i][self._alive[:i]]])
-            if _overlap_one_many(corners[i], others).any():
+            if overlap_one_many(corners[i], others).any():
                 self._alive[i] = False
 
     # ------------------------------------------------------------------ per-step helpers
@@ -647,19 +317,19 @@ class IDMObservation:
 
     def _corners(self) -> Array:
         """``[N, 4, 2]`` agent boxes (centre on the path at ``s``, heading along the path)."""
-        return _boxes(self._x, self._y, self._tx, self._ty, self._half_length, self._half_width)
+        return oriented_boxes(self._x, self._y, self._tx, self._ty, self._half_length, self._half_width)
 
-    def _remove_far(self, ego: _Ego) -> None:
+    def _remove_far(self, ego: EgoGeometry) -> None:
         r2 = self.cfg.radius**2
         self._alive &= (self._x - ego.cx) ** 2 + (self._y - ego.cy) ** 2 <= r2
         if len(self._f_ids):
             self._f_alive &= (self._f_states[:, 0] - ego.cx) ** 2 + (self._f_states[:, 1] - ego.cy) ** 2 <= r2
 
-    def _ego_objects(self, ego: _Ego) -> tuple[Array, Array]:
+    def _ego_objects(self, ego: EgoGeometry) -> tuple[Array, Array]:
         """Outline ``[E, 6, 2]`` and velocity ``[E, 2]`` of the ego entries (nuPlan: the box)."""
-        return _outline(ego.corners)[None], ego.velocity[None]
+        return box_outline(ego.corners)[None], ego.velocity[None]
 
-    def _ego_rules(self, ego: _Ego, corners: Array, candidate: np.ndarray) -> None:
+    def _ego_rules(self, ego: EgoGeometry, corners: Array, candidate: np.ndarray) -> None:
         """Hook for interPlan's behaviour rules (edits ``candidate`` in place); nuPlan has none."""
 
     def _lead_speed_rule(self, lead: np.ndarray, v_lead: Array) -> Array:
@@ -669,7 +339,7 @@ class IDMObservation:
     # ------------------------------------------------------------------ the step
     def advance(self, ego_state: np.ndarray, light_states: dict[int, int]) -> None:
         """Move the world from iteration ``k`` to ``k + 1`` (ego state and lights at ``k``)."""
-        ego = _Ego.of(np.asarray(ego_state, dtype=np.float64))
+        ego = EgoGeometry.of(np.asarray(ego_state, dtype=np.float64))
         if len(self._ids):
             self._step_agents(ego, light_states)
         if self.trigger_pedestrians:
@@ -688,7 +358,7 @@ class IDMObservation:
             self._update_pose()
         self._remove_far(ego)
 
-    def _step_agents(self, ego: _Ego, light_states: dict[int, int]) -> None:
+    def _step_agents(self, ego: EgoGeometry, light_states: dict[int, int]) -> None:
         """One IDM step of every agent: objects, batched lead search, red lights, integration."""
         cfg, paths = self.cfg, self._paths
         n = len(self._ids)
@@ -781,21 +451,21 @@ class InterPlanObservation(IDMObservation):
         self._ego_lane: int | None = None
         super().initialize(scenario)
 
-    def _expanded(self, ego: _Ego) -> Array:
+    def _expanded(self, ego: EgoGeometry) -> Array:
         return ego.stretched(max(ego.speed, 0.0) * self.cfg.expanded_horizon)
 
-    def _ego_objects(self, ego: _Ego) -> tuple[Array, Array]:
+    def _ego_objects(self, ego: EgoGeometry) -> tuple[Array, Array]:
         boxes = np.stack([ego.corners, self._expanded(ego)])
-        return _outline(boxes), np.stack([ego.velocity, ego.velocity])
+        return box_outline(boxes), np.stack([ego.velocity, ego.velocity])
 
-    def _lane_of_ego(self, ego: _Ego) -> int | None:
+    def _lane_of_ego(self, ego: EgoGeometry) -> int | None:
         """The ego's lane: kept while the box centre stays in the previous lane's polygon."""
         prev = self._ego_lane
         if prev is None or not shapely.contains_xy(self._map.lanes[prev].polygon, ego.cx, ego.cy):
             self._ego_lane = self._map.lane_at(np.array([ego.cx, ego.cy]), float(np.arctan2(ego.s, ego.c)))
         return self._ego_lane
 
-    def _ego_rules(self, ego: _Ego, corners: Array, candidate: np.ndarray) -> None:
+    def _ego_rules(self, ego: EgoGeometry, corners: Array, candidate: np.ndarray) -> None:
         n = len(self._ids)
         coin = self._rng.random(n) < 0.5  # drawn every step for every agent: runs are reproducible
         paths = self._paths
@@ -813,7 +483,7 @@ class InterPlanObservation(IDMObservation):
         keep = (same_rb & ~behind & yields) | (other & (b != Behavior.DEFAULT))
         check = np.flatnonzero(keep & other & candidate[:, 1])
         if len(check):
-            keep[check] &= ~_overlap_one_many(self._expanded(ego), corners[check])
+            keep[check] &= ~overlap_one_many(self._expanded(ego), corners[check])
         candidate[:, 1] &= keep
 
     def _lead_speed_rule(self, lead: np.ndarray, v_lead: Array) -> Array:
