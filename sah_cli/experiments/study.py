@@ -330,7 +330,7 @@ def plot_study(kind: str, table: pd.DataFrame, split: str, path: Path) -> None:
                            else ("train_windows", "training windows", "dataset"))
     x = table[xcol].astype(float).to_numpy()
     overall = overall_label(split)
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = plt.subplots(figsize=(9.5, 4.5))
     for c in score_columns(kind, table):
         if c == overall:
             continue
@@ -339,13 +339,18 @@ def plot_study(kind: str, table: pd.DataFrame, split: str, path: Path) -> None:
     for xi, yi, name in zip(x, table[overall].astype(float), table[label]):
         if np.isfinite(xi) and np.isfinite(yi):
             ax.annotate(str(name), (xi, yi), textcoords="offset points", xytext=(5, 6), fontsize=9)
-    if np.all(x > 0) and len(x) > 1 and np.nanmax(x) / np.nanmin(x) > 3:
+    finite = x[np.isfinite(x)]
+    if len(finite) > 1 and np.all(finite > 0) and finite.max() / finite.min() > 3:
         ax.set_xscale("log")
+    ax.minorticks_off()
+    ax.set_xticks(finite, [f"{v:,.0f}" for v in finite])
+    ax.margins(x=0.12)
+    ax.set_ylim(-3, 103)  # scores x100
     ax.set_xlabel(xlabel)
     ax.set_ylabel("score")
     ax.set_title(f"SAH-Drive: score vs {xlabel} ({split})")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     tmp = path.with_name(f".{path.stem}.tmp.png")
     fig.savefig(tmp, dpi=100)
