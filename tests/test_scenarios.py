@@ -270,6 +270,20 @@ def test_test14_hard_without_a_list_and_mine_on_another_split(tmp_path, capsys):
     assert "split val14 is not mined" in capsys.readouterr().err
 
 
+def test_test14_hard_pool_generation_keeps_files_written_before_a_hard_kill(tmp_path, monkeypatch):
+    """Mining's pool generation killed before it wrote its index (SIGKILL): the scenario files
+    already written are taken back, not generated again; a file of another seed is."""
+    entries = splits_mod.split_spec("test14-hard-pool", per_type=2, types=("starting_left_turn",)).entries()
+    first = splits_mod.ensure_entries("test14-hard-pool", entries, tmp_path, workers=1)
+    (tmp_path / "test14-hard-pool" / "index.json").unlink()  # what a kill before the index leaves
+    monkeypatch.setattr(splits_mod, "_generate_one", lambda a: pytest.fail(f"{a[0]} generated again"))
+    assert splits_mod.ensure_entries("test14-hard-pool", entries, tmp_path, workers=1) == first
+    (tmp_path / "test14-hard-pool" / "index.json").unlink()
+    moved = [(sid, t, seed + 7) for sid, t, seed in entries[:1]]
+    with pytest.raises(pytest.fail.Exception, match="starting_left_turn/000 generated again"):
+        splits_mod.ensure_entries("test14-hard-pool", moved, tmp_path, workers=1)
+
+
 def test_mine_on_a_tiny_pool_writes_the_list_the_split_then_uses(tmp_path, capsys):
     """mine=true: PDM-Closed on a 2-scenario pool, the worse kept; the split then reads that list."""
     import json

@@ -192,6 +192,22 @@ def _write_index(cache: Path, split: str, rows: dict) -> None:
     os.replace(tmp, path)
 
 
+def _recover_row(cache: Path, scenario_id: str, seed: int) -> dict | None:
+    """The listing row of a cached scenario file that the index does not name yet (the run that
+    wrote it was killed before writing the index), when it is of this generator and seed."""
+    path = cache_file(cache, scenario_id)
+    if not path.exists():
+        return None
+    try:
+        meta = read_metadata(path, check_version=False)
+        if (meta.get("generator_version"), meta.get("scenario_id"), meta.get("seed")) != (
+                GENERATOR_VERSION, scenario_id, seed):
+            return None
+        return listing_row(load_scenario(path))
+    except SahError:
+        return None  # unreadable: generated again
+
+
 def _valid_cached(cache: Path, scenario_id: str, row: dict | None) -> bool:
     if row is None:
         return False
@@ -238,7 +254,14 @@ def ensure_entries(split_name: str, entries: list[tuple[str, str, int]], cache_d
     (``<cache>/<split_name>/``); return their listing rows in the order of ``entries``."""
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     rows = _read_index(cache, split_name)
+    recovered = 0
+    for sid, _, seed in entries:  # files written before a hard kill (the index is written last)
+        if sid not in rows and (row := _recover_row(cache, sid, seed)) is not None:
+            rows[sid] = row
+            recovered += 1
     todo = [(sid, t, seed) for sid, t, seed in entries if not _valid_cached(cache, sid, rows.get(sid))]
+    if recovered and not todo:
+        _write_index(cache, split_name, rows)
     done = len(entries) - len(todo)
     if progress:
         progress(done, len(entries))
@@ -255,12 +278,17 @@ def ensure_entries(split_name: str, entries: list[tuple[str, str, int]], cache_d
                     if progress:
                         progress(done, len(entries))
             else:
-                with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
+                pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init)
+                try:
                     for row in pool.map(_generate_one, args, chunksize=2):
                         rows[row["id"]] = row
                         done += 1
                         if progress:
                             progress(done, len(entries))
+                except BaseException:  # Ctrl-C: do not generate the queued scenarios first
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+                pool.shutdown(wait=True)
         finally:
             # keep what was generated even when interrupted
             _write_index(cache, split_name, rows)
