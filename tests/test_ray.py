@@ -25,7 +25,7 @@ TIMING = ("planner_ms_mean", "planner_ms_median", "planner_ms_max", "sim_overhea
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray for the module, 2 CPUs, no dashboard; the runner uses it as it is."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
 

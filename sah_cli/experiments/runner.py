@@ -305,7 +305,9 @@ def _execute_ray(tasks: list[Task], worker: dict, on_row: Callable[[dict], None]
     except ImportError:
         raise SahError("worker=ray needs Ray, which is not installed: pip install '.[ray]'") from None
     if not ray.is_initialized():
-        kwargs = {"address": address} if address else {"include_dashboard": bool(worker.get("dashboard", False))}
+        # no address: a fresh local instance ("local"), never whichever cluster this machine ran last
+        kwargs = {"address": address} if address else {"address": "local",
+                                                       "include_dashboard": bool(worker.get("dashboard", False))}
         if worker.get("num_cpus") and not address:
             kwargs["num_cpus"] = int(worker["num_cpus"])
         try:
