@@ -165,6 +165,7 @@ def test_scorer_config_has_the_diffusion_es_weights():
     assert (s.progress_weight, s.ttc_weight, s.comfort_weight, s.lane_following_weight, s.proximity_weight) == \
         (2.0, 5.0, 5.0, 1.0, 5.0)
     assert s.scale == 100.0 and s.ttc_min_speed == 1.5 and s.comfort.max_abs_lon_jerk == 3.0
+    assert (s.direction_compliance, s.direction_violation) == (2.0, 6.0)  # Diffusion-ES's (SAH-Drive: 6 / 12 m)
     assert cfg.rule.scorer == s  # the rule step's context is scored alike
 
 

@@ -12,8 +12,8 @@ proximity_weight: 5.0
 scale: 100.0  # scores on 0-100: Diffusion-ES's cost is -100 x its PDM score
 progress_distance_threshold: 0.1  # [m]
 clip_progress: false
-direction_compliance: 6.0  # [m]
-direction_violation: 12.0  # [m]
+direction_compliance: 2.0  # [m] Diffusion-ES 2 m (SAH-Drive: 6 m; sah_drive_facts.md 1.1)
+direction_violation: 6.0  # [m] Diffusion-ES 6 m (SAH-Drive: 12 m)
 ttc_offsets: [0, 3, 6, 9]  # [steps of dt]
 ttc_stopped_speed: null  # [m/s] stopped steps are not skipped
 ttc_min_speed: 1.5  # [m/s] box projected at max(speed, 1.5 m/s) (ttc_fixed_speed=False)
