@@ -1,16 +1,17 @@
 """Diffusion-ES's planning cost per call, next to PDM-Closed and SAH-Drive, measured in one run.
 
-On the first ``per_type`` scenarios of every interplan type, each simulated for ``max_steps``
-iterations in this process (torch with 2 threads, as the 2-core budget), with PDM-Closed,
-SAH-Drive, Diffusion-ES at the faithful budget (``conf/planner/diffusion_es.yaml``: 128 members,
-20 generations, 100 initial DDIM steps) and the fast one (``diffusion_es_fast.yaml``). Reported
+On the first ``limit`` (2) of the first ``per_type`` scenarios of every interplan type,
+each simulated for ``max_steps`` (6: replans at iterations 0 and 5) iterations in this
+process (torch with 2 threads, as the 2-core budget), with PDM-Closed, SAH-Drive,
+Diffusion-ES at the faithful budget (``conf/planner/diffusion_es.yaml``: 128 members, 20
+generations, 100 initial DDIM steps) and the fast one (``diffusion_es_fast.yaml``). Reported
 per planner: the median and the slowest replanning call (PDM-Closed plans at every call; the
 others replan every 5th and return the previous trajectory in between, which is not counted),
 and the real-time factor (all planning time / simulated time). The machine's 1-minute load
 average before and after is reported with them: on a shared machine the wall times scale with it.
 
-Run: ``.venv/bin/python -m bench.des_bench [--per-type N] [--max-steps N]`` (``make bench`` calls
-:func:`bench_des` with the defaults).
+Run: ``.venv/bin/python -m bench.des_bench [--per-type N] [--max-steps N] [--limit N]
+[--threads N]`` (``make bench`` calls :func:`bench_des` with the defaults).
 """
 
 from __future__ import annotations
@@ -43,8 +44,8 @@ def _replan_ms(info) -> np.ndarray:
     return ms[np.array([bool(f.get("replan", True)) for f in info.frames])]
 
 
-def bench_des(cache: Path | None = None, per_type: int = 1, max_steps: int = 20, threads: int = 2,
-              limit: int | None = None) -> dict:
+def bench_des(cache: Path | None = None, per_type: int = 1, max_steps: int = 6, threads: int = 2,
+              limit: int | None = 2) -> dict:
     from sah_cli.scenario.splits import load_split, split_spec
 
     torch.set_num_threads(threads)
@@ -85,12 +86,12 @@ def _run_steps(sc, cfg: dict, max_steps: int | None):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-type", type=int, default=1)
-    ap.add_argument("--max-steps", type=int, default=20)
+    ap.add_argument("--max-steps", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--limit", type=int, default=None, help="only the first N scenarios")
+    ap.add_argument("--limit", type=int, default=2, help="only the first N scenarios (0: all)")
     args = ap.parse_args()
     for k, v in bench_des(per_type=args.per_type, max_steps=args.max_steps, threads=args.threads,
-                          limit=args.limit).items():
+                          limit=args.limit or None).items():
         print(f"{k:<48} {v}")
 
 
