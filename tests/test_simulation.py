@@ -318,8 +318,8 @@ def test_summary_counts_failures_as_zero():
 def test_registry_errors(small_val14):
     with pytest.raises(SahError, match="valid"):
         build_planner({"name": "nope"}, small_val14[0])
-    with pytest.raises(SahError, match="not implemented yet"):
-        build_planner({"name": "diffusion_es"}, small_val14[0])
+    with pytest.raises(SahError, match="planner.search.population"):
+        build_planner({"name": "diffusion_es", "search": {"population": 3}}, small_val14[0])
     with pytest.raises(SahError, match="planner.regulator: must be a mapping"):
         build_planner({"name": "sah_drive", "regulator": 3}, small_val14[0])
     with pytest.raises(SahError, match="unknown option"):
@@ -349,7 +349,7 @@ def test_sah_simulate_writes_the_run_folder(cache_dir, small_val14, tmp_path, ca
 
 @pytest.mark.parametrize("args, text", [
     (["planner=nope"], "unknown planner 'nope'; valid"),
-    (["planner=diffusion_es"], "not implemented yet"),
+    (["planner=diffusion_es", "planner.search.population=3"], "planner.search.population"),
     (["max_steps=0"], "max_steps"),
     (["worker=nope"], "unknown worker 'nope'; valid"),
     (["planner=idm", "controller=command_replay"], "planner idm stores none"),
