@@ -31,15 +31,15 @@ def test_help_lists_all_subcommands():
     assert set(COMMANDS) == {"train", "simulate", "ablate", "study", "profile", "report", "scenarios"}
 
 
-@pytest.mark.parametrize("cmd", ["study", "profile", "report"])
-def test_pending_commands_exit_2(cmd, capsys):
+def test_every_driver_module_is_built():
+    """study / profile / report live in sah_cli/cli/<name>.py; none still says "not implemented yet"."""
     import importlib
 
-    if not getattr(importlib.import_module(f"sah_cli.cli.{cmd}"), "PENDING", None):
-        pytest.skip(f"sah {cmd} is built")  # its own tests cover it
-    assert main([cmd, "seed=1", "--out", "/tmp/x"]) == 2
-    err = capsys.readouterr().err
-    assert "not implemented yet" in err and err.count("\n") == 1
+    from sah_cli.cli.main import MODULE_DRIVERS
+
+    for name in MODULE_DRIVERS:
+        module = importlib.import_module(f"sah_cli.cli.{name}")
+        assert not getattr(module, "PENDING", None) and callable(module.run), name
 
 
 def test_bad_inputs_are_one_line_errors(capsys):

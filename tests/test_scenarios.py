@@ -233,7 +233,7 @@ def test_test14_hard_reads_its_list_and_generates_only_those(tmp_path, monkeypat
     rc, _, err = _listing([f"split.list={tmp_path / 'list.json'}", f"cache_dir={cache}"], capsys)
     assert rc == 2 and len(err.splitlines()) == 1
     assert "list.json has no " in err and "near_multiple_vehicles" in err
-    assert "sah scenarios --split test14-hard mine=true" in err
+    assert "sah scenarios --split test14-hard --mine" in err
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -257,13 +257,13 @@ def test_a_stale_test14_hard_list_is_a_one_line_error_naming_the_remine(changes,
     assert rc == 2 and rows == [] and len(err.splitlines()) == 1
     assert message in err
     if "lacks" not in message:
-        assert f"re-mine it: sah scenarios --split test14-hard mine=true split.list={path}" in err
+        assert f"re-mine it: sah scenarios --split test14-hard --mine split.list={path}" in err
 
 
 def test_test14_hard_without_a_list_and_mine_on_another_split(tmp_path, capsys):
     rc, _, err = _listing([f"split.list={tmp_path / 'none.json'}", f"cache_dir={tmp_path}"], capsys)
     assert rc == 2 and err == (f"error: test14-hard: no mined list at {tmp_path / 'none.json'}; mine it: "
-                               f"sah scenarios --split test14-hard mine=true split.list={tmp_path / 'none.json'}")
+                               f"sah scenarios --split test14-hard --mine split.list={tmp_path / 'none.json'}")
     from sah_cli.cli.main import main
 
     assert main(["scenarios", "--split", "val14", "mine=true"]) == 2
@@ -285,7 +285,7 @@ def test_test14_hard_pool_generation_keeps_files_written_before_a_hard_kill(tmp_
 
 
 def test_mine_on_a_tiny_pool_writes_the_list_the_split_then_uses(tmp_path, capsys):
-    """mine=true: PDM-Closed on a 2-scenario pool, the worse kept; the split then reads that list."""
+    """--mine: PDM-Closed on a 2-scenario pool, the worse kept; the split then reads that list."""
     import json
 
     from sah_cli.experiments import mining
@@ -294,7 +294,7 @@ def test_mine_on_a_tiny_pool_writes_the_list_the_split_then_uses(tmp_path, capsy
     path, cache = tmp_path / "mined.json", tmp_path / "cache"
     tiny = [f"split.list={path}", f"cache_dir={cache}", "split.pool_per_type=2", "split.keep_per_type=1",
             "split.types=[stationary_in_traffic]"]
-    rc, rows, err = _listing(["mine=true", "workers=2", *tiny], capsys)
+    rc, rows, err = _listing(["--mine", "workers=2", *tiny], capsys)
     assert rc == 0, err
     data = json.loads(path.read_text())
     assert (data["pool_per_type"], data["keep_per_type"], data["generator_version"]) == (2, 1,

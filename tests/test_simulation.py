@@ -335,6 +335,9 @@ def test_sah_simulate_writes_the_run_folder(cache_dir, small_val14, tmp_path, ca
     assert rc == 0
     for name in ("config.yaml", "simulate.log", "results.csv", "results.parquet", "summary.csv", "summary.md"):
         assert (out / name).exists(), name
+    from sah_cli.scenario.recipes import GENERATOR_VERSION
+
+    assert f"generator_version: {GENERATOR_VERSION}" in (out / "config.yaml").read_text()  # sah report checks it
     df = pd.read_csv(out / "results.csv")
     assert len(df) == 3 and (df["status"] == "ok").all()
     need = {"scenario_id", "scenario_type", "split", "planner", "observation", "score", "status", "error",
@@ -352,6 +355,7 @@ def test_sah_simulate_writes_the_run_folder(cache_dir, small_val14, tmp_path, ca
     (["planner=diffusion_es", "planner.search.population=3"], "planner.search.population"),
     (["max_steps=0"], "max_steps"),
     (["worker=nope"], "unknown worker 'nope'; valid"),
+    (["worker=sequential", "worker.threads=0"], "worker.threads must be an integer >= 1"),
     (["planner=idm", "controller=command_replay"], "planner idm stores none"),
     (["controller=nope"], "unknown controller 'nope'"),
 ])
@@ -512,3 +516,26 @@ def test_resume_key_holds_the_scenario_digest(tmp_path):
     assert same[0].config_hash == same[1].config_hash != changed[0].config_hash
     other_planner = build_tasks(OmegaConf.merge(cfg, {"planner": {"name": "log_replay"}}), [row], tmp_path)
     assert other_planner[0].config_hash != same[0].config_hash
+
+
+@pytest.mark.parametrize("worker, expected", [({"name": "sequential", "threads": 3}, 3),
+                                              ({"name": "sequential"}, 1),
+                                              ({"name": "process"}, 1)])  # one task: runs in this process
+def test_in_process_tasks_run_with_the_configured_torch_threads(worker, expected):
+    """In this process the runner sets torch's thread count explicitly (torch's default, one per
+    core, is much slower on a busy machine) and gives the caller's back afterwards."""
+    import torch
+
+    from sah_cli.experiments.runner import execute
+
+    seen: list[int] = []
+    original = torch.get_num_threads()
+    torch.set_num_threads(2)  # the caller's setting, which the run must give back
+    task = Task(scenario_id="val14/x/000", scenario_type="x", scenario_file="none", split="val14", planner={},
+                observation={"name": "nonreactive"}, controller="two_stage", config_hash="h", logs_dir=None,
+                viz_dir=None, max_steps=None, seed=0)
+    try:
+        execute([task], worker, on_row=lambda row: None, task_fn=lambda t: seen.append(torch.get_num_threads()) or {})
+        assert seen == [expected] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(original)

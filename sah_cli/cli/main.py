@@ -79,6 +79,8 @@ def _parser() -> argparse.ArgumentParser:
             sp.add_argument("--format", choices=("table", "csv"), default=None, help="output format")
             sp.add_argument("--render", type=Path, default=None, help="write one PNG per listed scenario here")
             sp.add_argument("--workers", type=int, default=None, help="generation processes")
+            sp.add_argument("--mine", action="store_true",
+                            help="test14-hard: mine the list again on every core and rewrite it (= mine=true)")
     return p
 
 
@@ -143,6 +145,8 @@ def _run_scenarios(args) -> int:
             overrides.append(f"{key}={value}")
     if args.render is not None:
         overrides.append(f"render={args.render.resolve()}")
+    if args.mine:
+        overrides.append("mine=true")
     cfg = compose("scenarios", overrides)
     check_out_dir(cfg.get("render"), "--render")
     return run_scenarios(cfg)

@@ -20,8 +20,9 @@ def validate_run_config(cfg: DictConfig) -> None:
         raise SahError(f"max_steps must be >= 1, got {cfg.max_steps}")
     if cfg.split.limit is not None and int(cfg.split.limit) < 1:
         raise SahError(f"split.limit must be >= 1, got {cfg.split.limit}")
-    if cfg.worker.name not in ("sequential", "process", "ray"):
-        raise SahError(f"unknown worker '{cfg.worker.name}'; valid: sequential, process, ray")
+    from sah_cli.experiments.runner import check_worker
+
+    check_worker(OmegaConf.to_container(cfg.worker, resolve=True))  # a dead Ray address fails before generation
     if cfg.worker.get("workers") is not None and int(cfg.worker.workers) < 1:
         raise SahError(f"worker.workers must be >= 1, got {cfg.worker.workers}")
 
@@ -73,6 +74,7 @@ def run_simulate(cfg: DictConfig) -> int:
     from sah_cli.planners.registry import check_planner
     from sah_cli.reports.tables import markdown_table, write_results, write_summary
     from sah_cli.experiments.mining import split_rows
+    from sah_cli.scenario.recipes import GENERATOR_VERSION
     from sah_cli.scenario.splits import REAL, default_cache_dir, real_split_rows, select_rows, split_spec
 
     validate_run_config(cfg)
@@ -86,7 +88,9 @@ def run_simulate(cfg: DictConfig) -> int:
     split_name = cfg.split.name
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    # the generator version is part of what a run was made on (sah report flags runs that differ)
+    version = "" if real else f"generator_version: {GENERATOR_VERSION}\n"
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg) + version)
     log = logging.getLogger("sah.simulate")
     log.handlers.clear()
     handler = logging.FileHandler(out / "simulate.log")

@@ -10,7 +10,7 @@ digests, the generator version, the hash of the PDM-Closed configuration that mi
 version and the pool / keep sizes. ``--split test14-hard`` generates only the listed scenarios and
 checks each digest; a list that does not match the current generator or mining configuration is
 a one-line error naming the command that re-mines it (``sah scenarios --split test14-hard
-mine=true``), never a silently different split.
+--mine``), never a silently different split.
 
 This module composes the split for the CLI (:func:`split_rows`): the scenario stage below knows
 nothing of mining. Mining keeps its per-scenario simulation rows in
@@ -88,7 +88,7 @@ def select_hardest(rows: list[dict], keep: int = KEEP_PER_TYPE) -> list[dict]:
 # ---------------------------------------------------------------------------- the list on disk
 def remine_command(list_path: Path | None, pool_per_type: int, keep_per_type: int) -> str:
     """The command line that (re-)mines this list."""
-    cmd = "sah scenarios --split test14-hard mine=true"
+    cmd = "sah scenarios --split test14-hard --mine"
     if pool_per_type != POOL_PER_TYPE:
         cmd += f" split.pool_per_type={pool_per_type}"
     if keep_per_type != KEEP_PER_TYPE:

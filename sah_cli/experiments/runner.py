@@ -212,12 +212,7 @@ def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None],
     """
     name = worker.get("name", "process")
     if name == "sequential" or len(tasks) <= 1 and name != "ray":
-        for t in tasks:
-            try:
-                row = task_fn(t)
-            except Exception as exc:
-                row = _failed_row(t, f"task raised {type(exc).__name__}: {exc}", t.observation.get("name", "auto"))
-            on_row(row)
+        _execute_here(tasks, int(worker.get("threads") or 1), on_row, task_fn)
         return
     if name == "process":
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -247,6 +242,25 @@ def execute(tasks: list[Task], worker: dict, on_row: Callable[[dict], None],
         _execute_ray(tasks, worker, on_row, task_fn)
         return
     raise SahError(f"unknown worker '{name}'; valid: sequential, process, ray")
+
+
+def _execute_here(tasks: list[Task], threads: int, on_row: Callable[[dict], None],
+                  task_fn: Callable[[Task], dict]) -> None:
+    """Run ``tasks`` in this process with ``threads`` torch threads (restored afterwards): torch's
+    default, one thread per core, is several times slower than one thread on a busy machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for t in tasks:
+            try:
+                row = task_fn(t)
+            except Exception as exc:
+                row = _failed_row(t, f"task raised {type(exc).__name__}: {exc}", t.observation.get("name", "auto"))
+            on_row(row)
+    finally:
+        torch.set_num_threads(before)
 
 
 def _terminate(pool) -> None:
@@ -287,6 +301,9 @@ def check_worker(worker: dict) -> None:
     name = worker.get("name", "process")
     if name not in ("sequential", "process", "ray"):
         raise SahError(f"unknown worker '{name}'; valid: sequential, process, ray")
+    threads = worker.get("threads", 1)
+    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+        raise SahError(f"worker.threads must be an integer >= 1, got {threads!r}")
     if name != "ray":
         return
     timeout = worker.get("connect_timeout_s", 10)
