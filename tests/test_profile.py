@@ -22,15 +22,13 @@ from sah_cli.experiments.profile import (
     CSV_COLUMNS,
     SUMMARY_COLUMNS,
     Trace,
-    activation_markdown,
-    activation_table,
-    load_runs,
     paper_markdown,
     parse_scenario_id,
     summary_markdown,
     summary_table,
     trace_frame,
 )
+from sah_cli.reports.activation import activation_markdown, activation_table, load_runs
 from sah_cli.types import SahError
 
 A = "val14/starting_straight_traffic_light_intersection_traversal/000"

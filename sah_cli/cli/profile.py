@@ -37,7 +37,8 @@ def compose_jobs(overrides: list[str], compose: Callable[[str, list[str]], DictC
     scenario's planners run back to back), the run folders' results and notes for profile.md.
     SahError (one line) for any bad input."""
     from sah_cli.cli.simulate import controller_name
-    from sah_cli.experiments.profile import HOW_TO_FIND, TraceJob, load_runs, parse_scenario_id
+    from sah_cli.experiments.profile import HOW_TO_FIND, TraceJob, parse_scenario_id
+    from sah_cli.reports.activation import load_runs
     from sah_cli.planners.registry import check_planner
 
     for ov in overrides:
@@ -104,7 +105,8 @@ def run(args, compose) -> int:
 
     from sah_cli.cli.main import check_out_dir
     from sah_cli.cli.simulate import default_out
-    from sah_cli.experiments.profile import activation_table, run_profile
+    from sah_cli.experiments.profile import run_profile
+    from sah_cli.reports.activation import activation_table
     from sah_cli.scenario.splits import default_cache_dir
 
     out = Path(args.out if args.out is not None else default_out("profile")).resolve()

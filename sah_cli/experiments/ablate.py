@@ -143,7 +143,7 @@ def ablation_markdown(table: pd.DataFrame, floatfmt: str = "{:.1f}") -> str:
 
 def write_ablation(out: Path, table: pd.DataFrame, split: str) -> str:
     """Write ``ablation.csv`` (numeric) and ``ablation.md``; return the Markdown table."""
-    from sah_cli.reports.tables import _atomic
+    from sah_cli.reports.tables import write_atomic
 
     md = ablation_markdown(table)
     failed = table[table["failed"] > 0]
@@ -152,8 +152,8 @@ def write_ablation(out: Path, table: pd.DataFrame, split: str) -> str:
     text = (f"# SAH-Drive ablation: {split}\n\nScores x100 (mean over scenarios; failed scenarios count as 0); "
             f"in brackets the change against the full planner ({FULL}). Run folders: `<variant>/` beside this "
             f"file.\n\n{md}{notes}{chr(10) if notes else ''}")
-    _atomic(out / "ablation.csv", lambda p: table.to_csv(p, index=False, float_format="%.4f"))
-    _atomic(out / "ablation.md", lambda p: p.write_text(text))
+    write_atomic(out / "ablation.csv", lambda p: table.to_csv(p, index=False, float_format="%.4f"))
+    write_atomic(out / "ablation.md", lambda p: p.write_text(text))
     return md
 
 

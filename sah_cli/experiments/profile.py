@@ -7,8 +7,8 @@ of every frame - is stored atomically as ``<out>/traces/<planner>__<scenario>.js
 of what produced it, so a rerun with the same ``--out`` reuses the finished pairs.
 
 The pure part: traces in, tables out. ``trace_frame`` is ``profile.csv`` (one row per frame),
-``summary_table`` the per planner x scenario totals of ``profile.md``, ``activation_table`` the
-learning-planner activation rate per split from ``results.csv`` run folders; ``plot_profile``
+``summary_table`` the per planner x scenario totals of ``profile.md`` (the activation rate per
+split comes from ``sah_cli.reports.activation``); ``plot_profile``
 draws ``profile.png``.
 """
 
@@ -18,13 +18,14 @@ import json
 import math
 import os
 import platform
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from sah_cli.reports.activation import activation_markdown
 from sah_cli.types import LONG_TAIL_TYPES, SahError
 
 #: The baseline every total is compared against (the "SAH / PDM" ratio).
@@ -195,131 +196,6 @@ def paper_markdown(summary: pd.DataFrame, types: Mapping[str, str]) -> str:
                      f"{p['sah_drive']:.2f} | {_fmt(sah['vs_pdm'], '.2f')} | {p['sah_drive'] / p['pdm_closed']:.2f} | "
                      f"{_fmt(100 * sah['activation'], '.2f')} % | {100 * p['activation']:.2f} % |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
-
-
-# ---------------------------------------------------------------------------- activation over splits
-def activation_table(runs: Sequence[tuple[str, pd.DataFrame]]) -> pd.DataFrame:
-    """The learning planner's activation rate per split, run and scenario type.
-
-    ``runs``: (run label, its results) (``results.csv``: ``split``, ``planner``, ``scenario_type``,
-    ``status``, ``learning_activation``; its folder in ``attrs["path"]``). Rows: ``split``, ``run``,
-    ``path``, ``planner``, ``scenario_type``
-    (the paper's type order, then ``overall``), ``scenarios`` (finished ones that report an
-    activation), ``failed`` (left out), ``activation`` (mean fraction), ``activated`` (scenarios
-    with any learning frame).
-    """
-    from sah_cli.reports.tables import TYPE_ORDER
-
-    rows = []
-    for label, df in runs:
-        ok = df["status"].astype(str) == "ok"
-        act = pd.to_numeric(df["learning_activation"], errors="coerce")
-        for split in dict.fromkeys(df["split"].astype(str)):
-            d = df.assign(_ok=ok, _act=act)[df["split"].astype(str) == split]
-            types = set(d["scenario_type"].astype(str))
-            order = [t for t in TYPE_ORDER if t in types] + sorted(types - set(TYPE_ORDER))
-            planner = ", ".join(dict.fromkeys(d["planner"].astype(str)))
-            for t in [*order, "overall"]:
-                g = d if t == "overall" else d[d["scenario_type"].astype(str) == t]
-                good = g[g["_ok"] & g["_act"].notna()]["_act"]
-                rows.append({"split": split, "run": label, "path": str(df.attrs.get("path", "")),
-                             "planner": planner, "scenario_type": t,
-                             "scenarios": len(good), "failed": int((~g["_ok"]).sum()),
-                             "activation": float(good.mean()) if len(good) else float("nan"),
-                             "activated": int((good > 0).sum())})
-    return pd.DataFrame(rows, columns=["split", "run", "path", "planner", "scenario_type", "scenarios", "failed",
-                                       "activation", "activated"])
-
-
-def activation_markdown(table: pd.DataFrame) -> str:
-    """One Markdown table per split: a row per scenario type (then overall), a column per run; a
-    cell is the mean activation in percent and, in brackets, the scenarios with any learning frame."""
-    parts = []
-    for split in dict.fromkeys(table["split"]):
-        t = table[table["split"] == split]
-        runs = list(dict.fromkeys(t["run"]))
-        lines = [f"### {split}", "", "| scenario type | " + " | ".join(runs) + " |",
-                 "|---|" + "|".join("---:" for _ in runs) + "|"]
-        for st in dict.fromkeys(t["scenario_type"]):
-            cells = []
-            for run in runs:
-                c = t[(t["run"] == run) & (t["scenario_type"] == st)]
-                if c.empty or not c["scenarios"].iloc[0]:
-                    cells.append("-")
-                else:
-                    r = c.iloc[0]
-                    cells.append(f"{100 * r['activation']:.2f} % ({int(r['activated'])}/{int(r['scenarios'])})")
-            name = f"**{st}**" if st == "overall" else st
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        failed = t[(t["scenario_type"] == "overall") & (t["failed"] > 0)]
-        for _, r in failed.iterrows():
-            lines.append(f"\n{r['run']}: {int(r['failed'])} failed scenario(s) left out.")
-        parts.append("\n".join(lines) + "\n")
-    return "\n".join(parts)
-
-
-def _read_results(path: Path) -> pd.DataFrame:
-    try:
-        df = pd.read_csv(path)
-    except (OSError, ValueError) as exc:
-        raise SahError(f"profile.runs: cannot read {path}: {str(exc).splitlines()[0]}") from None
-    missing = [c for c in ("split", "planner", "scenario_type", "status") if c not in df.columns]
-    if missing:
-        raise SahError(f"profile.runs: {path} is not a sah results table (no {', '.join(missing)} column)")
-    if "learning_activation" not in df.columns:
-        hint = " (it has learning_rate: written by an older sah; re-run sah simulate)" \
-            if "learning_rate" in df.columns else ""
-        raise SahError(f"profile.runs: {path} has no learning_activation column{hint}")
-    if df.empty:
-        raise SahError(f"profile.runs: {path} has no rows")
-    if not pd.to_numeric(df["learning_activation"], errors="coerce").notna().any():
-        planners = ", ".join(dict.fromkeys(df["planner"].astype(str)))
-        raise SahError(f"profile.runs: {path}: no scenario reports a learning activation (planner {planners} has "
-                       "no rule / learning stages; give a SAH-Drive run folder)")
-    return df
-
-
-def load_runs(dirs: Iterable) -> list[tuple[str, pd.DataFrame]]:
-    """(run label, results) of every given run folder (a ``sah simulate`` folder, or a folder of
-    them such as a ``sah ablate`` one), the folder in ``results.attrs["path"]``; SahError, one line,
-    for a folder that is not one. A label is the planner, with the observation and then the folder's
-    name where that is needed to tell two runs of one split apart."""
-    found: list[tuple[Path, pd.DataFrame]] = []
-    for d in dirs:
-        p = Path(str(d)).expanduser()
-        if not p.is_dir():
-            raise SahError(f"profile.runs: {p} is not a folder")
-        if (p / "results.csv").is_file():
-            found.append((p, _read_results(p / "results.csv")))
-            continue
-        subs = sorted(q for q in p.iterdir() if (q / "results.csv").is_file())
-        if not subs:
-            raise SahError(f"profile.runs: {p} has no results.csv (not a finished sah simulate run folder)")
-        found.extend((q, _read_results(q / "results.csv")) for q in subs)
-    if len({str(p.resolve()) for p, _ in found}) < len(found):
-        raise SahError("profile.runs: a run folder is given twice")
-    def names(df: pd.DataFrame, col: str) -> str:
-        return ", ".join(dict.fromkeys(df[col].astype(str))) if col in df.columns else "?"
-
-    def key(p: Path, df: pd.DataFrame, level: int) -> tuple:
-        label = names(df, "planner")
-        if level >= 1:
-            label += f" / {names(df, 'observation')}"
-        if level >= 2:
-            label += f" ({p.name})"
-        if level >= 3:
-            label = f"{names(df, 'planner')} ({p})"
-        return tuple(dict.fromkeys(df["split"].astype(str))), label
-
-    out: list[tuple[str, pd.DataFrame]] = []
-    for p, df in found:
-        # the planner's name, with the observation and then the folder where that tells runs of a split apart
-        level = 0
-        while level < 3 and [key(q, d, level) for q, d in found].count(key(p, df, level)) > 1:
-            level += 1
-        df.attrs["path"] = str(p)
-        out.append((key(p, df, level)[1], df))
-    return out
 
 
 # ---------------------------------------------------------------------------- machine facts
@@ -570,11 +446,11 @@ def run_trace(job: TraceJob, sc, on_frame: Callable[[int], None] | None = None) 
 def write_profile(out: Path, traces: Sequence[Trace], facts: dict, activation: pd.DataFrame | None,
                   notes: Sequence[str] = ()) -> str:
     """Write ``profile.csv``, ``profile.md`` and ``profile.png``; return the Markdown."""
-    from sah_cli.reports.tables import _atomic
+    from sah_cli.reports.tables import write_atomic
 
     frame = trace_frame(traces)
     summary = summary_table(traces)
-    _atomic(out / "profile.csv", lambda p: frame.to_csv(p, index=False, float_format="%.4f"))
+    write_atomic(out / "profile.csv", lambda p: frame.to_csv(p, index=False, float_format="%.4f"))
     plot_profile(traces, out / "profile.png")
     paper = paper_markdown(summary, {t.scenario: t.scenario_type for t in traces})
     text = ["# Planning time per frame: PDM-Closed vs SAH-Drive", "",
@@ -609,9 +485,9 @@ def write_profile(out: Path, traces: Sequence[Trace], facts: dict, activation: p
     if notes:
         text += ["## Notes", "", *[f"- {n}" for n in notes], ""]
     md = "\n".join(text).rstrip("\n") + "\n"
-    _atomic(out / "profile.md", lambda p: p.write_text(md))
+    write_atomic(out / "profile.md", lambda p: p.write_text(md))
     if activation is not None and not activation.empty:
-        _atomic(out / "activation.csv", lambda p: activation.to_csv(p, index=False, float_format="%.4f"))
+        write_atomic(out / "activation.csv", lambda p: activation.to_csv(p, index=False, float_format="%.4f"))
     return md
 
 

@@ -295,7 +295,7 @@ def settings_text(rows: Sequence[StudyRow], pick: str = "best") -> str:
 def write_study(out: Path, kind: str, table: pd.DataFrame, split: str, rows: Sequence[StudyRow],
                 pending: Sequence[str] = (), pick: str = "best") -> str:
     """Write ``study.csv`` (numeric), ``study.md`` and ``study.png``; return the Markdown table."""
-    from sah_cli.reports.tables import _atomic
+    from sah_cli.reports.tables import write_atomic
 
     md = study_markdown(kind, table)
     failed = table[table["failed"] > 0]
@@ -309,8 +309,8 @@ def write_study(out: Path, kind: str, table: pd.DataFrame, split: str, rows: Seq
             f"scenarios count as 0), SAH-Drive with each checkpoint. {settings_text(rows, pick)} Run folders: "
             f"`train/<row>/` and `sim/<row>/` beside this file; every column in study.csv.\n\n{md}{notes}"
             f"{chr(10) if notes else ''}")
-    _atomic(out / "study.csv", lambda p: table.to_csv(p, index=False, float_format="%.4f"))
-    _atomic(out / "study.md", lambda p: p.write_text(text))
+    write_atomic(out / "study.csv", lambda p: table.to_csv(p, index=False, float_format="%.4f"))
+    write_atomic(out / "study.md", lambda p: p.write_text(text))
     if len(table):
         plot_study(kind, table, split, out / "study.png")
     return md

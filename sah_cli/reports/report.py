@@ -244,14 +244,14 @@ def report_markdown(rep: Report, s: Settings, plots: Sequence[str] = ()) -> str:
 def write_report(out: Path, rep: Report, s: Settings, plots: bool = True,
                  say: Callable[[str], None] = lambda _m: None) -> str:
     """Write the tables, runs.csv, the plots and report.md into ``out``; return report.md's text."""
-    from sah_cli.reports.tables import _atomic
+    from sah_cli.reports.tables import write_atomic
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for name, table, cols in (("table1", rep.table1, rep.columns1), ("table2", rep.table2, rep.columns2)):
         if table is None:
             continue
-        _atomic(out / f"{name}.csv", lambda p, t=table: t.to_csv(p, index=False, float_format="%.4f"))
+        write_atomic(out / f"{name}.csv", lambda p, t=table: t.to_csv(p, index=False, float_format="%.4f"))
         if plots:
             from sah_cli.reports.plots import bar_plot
 
@@ -260,7 +260,7 @@ def write_report(out: Path, rep: Report, s: Settings, plots: bool = True,
             bar_plot(table, cols, out / f"{name}.png", title, s.confidence)
             written.append(f"{name}.png")
         say(f"{name}: {len(table)} row(s), {len(cols)} column(s)")
-    _atomic(out / "runs.csv", lambda p: runs_frame(rep.collection).to_csv(p, index=False, float_format="%.4f"))
+    write_atomic(out / "runs.csv", lambda p: runs_frame(rep.collection).to_csv(p, index=False, float_format="%.4f"))
     md = report_markdown(rep, s, written)
-    _atomic(out / "report.md", lambda p: p.write_text(md))
+    write_atomic(out / "report.md", lambda p: p.write_text(md))
     return md

@@ -26,7 +26,8 @@ def results_frame(rows: Sequence[dict], columns: Sequence[str]) -> pd.DataFrame:
     return df[list(columns) + [c for c in df.columns if c not in columns]]
 
 
-def _atomic(path: Path, write) -> None:
+def write_atomic(path: Path, write) -> None:
+    """Write ``path`` atomically: ``write(tmp)`` fills a sibling temporary path, then it replaces ``path``."""
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
     os.replace(tmp, path)
@@ -35,8 +36,8 @@ def _atomic(path: Path, write) -> None:
 def write_results(out: Path, rows: Sequence[dict], columns: Sequence[str]) -> pd.DataFrame:
     """Write ``results.csv`` and ``results.parquet`` atomically; return the frame."""
     df = results_frame(rows, columns)
-    _atomic(out / "results.csv", lambda p: df.to_csv(p, index=False, float_format="%.6g"))
-    _atomic(out / "results.parquet", lambda p: df.to_parquet(p, index=False))
+    write_atomic(out / "results.csv", lambda p: df.to_csv(p, index=False, float_format="%.6g"))
+    write_atomic(out / "results.parquet", lambda p: df.to_parquet(p, index=False))
     return df
 
 
@@ -80,7 +81,7 @@ def markdown_table(df: pd.DataFrame, floatfmt: str = "{:.1f}") -> str:
 
 def write_summary(out: Path, df: pd.DataFrame, title: str) -> pd.DataFrame:
     summ = summary_frame(df)
-    _atomic(out / "summary.csv", lambda p: summ.to_csv(p, index=False, float_format="%.2f"))
+    write_atomic(out / "summary.csv", lambda p: summ.to_csv(p, index=False, float_format="%.2f"))
     text = f"# {title}\n\nScores x100 (mean over scenarios; failed scenarios count as 0).\n\n" + markdown_table(summ)
-    _atomic(out / "summary.md", lambda p: p.write_text(text))
+    write_atomic(out / "summary.md", lambda p: p.write_text(text))
     return summ
