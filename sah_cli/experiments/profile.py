@@ -415,19 +415,12 @@ def _work(rec: dict | None) -> str:
 
 def run_trace(job: TraceJob, sc, on_frame: Callable[[int], None] | None = None) -> Trace:
     """Simulate ``sc`` (a loaded Scenario) with the job's planner in this process and return the trace."""
-    from sah_cli.experiments.runner import benchmark_for, resolve_observation
+    from sah_cli.experiments.runner import benchmark_for, build_episode
     from sah_cli.metrics import evaluate
-    from sah_cli.planners.registry import build_planner
-    from sah_cli.sim.controllers import build_controller
     from sah_cli.sim.loop import run_scenario
-    from sah_cli.sim.observations import build_observation
 
     facts = machine_facts()
-    planner = build_planner(job.planner, sc)
-    obs_name = resolve_observation(job.observation.get("name", "auto"), sc.type)
-    params = {} if obs_name == "nonreactive" else {k: v for k, v in job.observation.items() if k != "name"}
-    observation = build_observation(obs_name, **params)
-    controller = build_controller(job.controller)
+    planner, _, observation, controller = build_episode(job.planner, job.observation, job.controller, sc)
     step = None if on_frame is None else (lambda k, *_: on_frame(k + 1))
     try:
         run, info = run_scenario(sc, planner, observation, controller, max_steps=job.max_steps, on_step=step)

@@ -84,14 +84,24 @@ def _failed_row(task: Task, error: str, observation: str, town: str = "", wall: 
     return row
 
 
+def build_episode(planner_cfg: dict, observation_cfg: dict, controller: str, sc) -> tuple:
+    """What one closed-loop run of scenario ``sc`` needs: (planner, observation name, observation,
+    controller). The observation ``auto`` resolves by scenario type; the non-reactive world takes
+    no parameters (the observation group's keys are those of the reactive worlds)."""
+    from sah_cli.planners.registry import build_planner
+    from sah_cli.sim.controllers import build_controller
+    from sah_cli.sim.observations import build_observation
+
+    obs_name = resolve_observation(observation_cfg.get("name", "auto"), sc.type)
+    params = {} if obs_name == "nonreactive" else {k: v for k, v in observation_cfg.items() if k != "name"}
+    return build_planner(planner_cfg, sc), obs_name, build_observation(obs_name, **params), build_controller(controller)
+
+
 def simulate_task(task: Task) -> dict:
     """Run one scenario and return its result row (never raises for a scenario's own failure)."""
     from sah_cli.metrics import evaluate
-    from sah_cli.planners.registry import build_planner
     from sah_cli.scenario.io import load_scenario
-    from sah_cli.sim.controllers import build_controller
     from sah_cli.sim.loop import run_scenario
-    from sah_cli.sim.observations import build_observation
 
     t0 = time.perf_counter()
     obs_name = resolve_observation(task.observation.get("name", "auto"), task.scenario_type)
@@ -99,12 +109,8 @@ def simulate_task(task: Task) -> dict:
     try:
         sc = load_scenario(Path(task.scenario_file))
         town = sc.town
-        planner = build_planner(task.planner, sc)
-        obs_params = {k: v for k, v in task.observation.items() if k != "name"}
-        if obs_name == "nonreactive":
-            obs_params = {}
-        observation = build_observation(obs_name, **obs_params)
-        controller = build_controller(task.controller)
+        planner, obs_name, observation, controller = build_episode(task.planner, task.observation,
+                                                                   task.controller, sc)
         run, info = run_scenario(sc, planner, observation, controller, max_steps=task.max_steps,
                                  keep_trajectories=task.logs_dir is not None or task.viz_dir is not None)
         metrics = evaluate(sc, run, benchmark=benchmark_for(sc.type))
