@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sah_cli.map.model import Lane, RoadMap, Roadblock
-from sah_cli.metrics import RESULT_KEYS, aggregate, evaluate, interplan, nuplan
+from sah_cli.metrics import RESULT_KEYS, aggregate, comfort, evaluate, interplan, nuplan
 from sah_cli.metrics.frames import build_index, ego_footprint, ego_frames, path_lookup
 from sah_cli.scenario.scenario import HISTORY_STEPS, AgentTracks, Scenario
 from sah_cli.sim.types import PACIFICA, AgentHistory, SimRun
@@ -399,24 +399,24 @@ def test_speed_limit(road_map, index):
 # ---------------------------------------------------------------------------------------------- comfort
 def test_savgol_matches_scipy_reference_values():
     # values from scipy's savgol_filter / savgol_coeffs documentation
-    y = nuplan.savgol_filter(np.array([2, 2, 5, 2, 1, 0, 1, 4, 9.0]), 5, 2)
+    y = comfort.savgol_filter(np.array([2, 2, 5, 2, 1, 0, 1, 4, 9.0]), 5, 2)
     np.testing.assert_allclose(y, [1.65714286, 3.17142857, 3.54285714, 2.85714286, 0.65714286, 0.17142857,
                                    1.0, 4.0, 9.0], atol=1e-6)
-    np.testing.assert_allclose(nuplan.savgol_coeffs(5, 2, pos=3), [-0.14285714, 0.17142857, 0.34285714,
+    np.testing.assert_allclose(comfort.savgol_coeffs(5, 2, pos=3), [-0.14285714, 0.17142857, 0.34285714,
                                                                    0.37142857, 0.25714286], atol=1e-6)
-    np.testing.assert_allclose(nuplan.savgol_coeffs(4, 2, pos=3, deriv=1), [0.45, -0.85, -0.65, 1.05], atol=1e-9)
+    np.testing.assert_allclose(comfort.savgol_coeffs(4, 2, pos=3, deriv=1), [0.45, -0.85, -0.65, 1.05], atol=1e-9)
     # polynomials up to the fit order are reproduced exactly (derivatives scaled by delta)
     t = np.arange(30) * 0.1
-    np.testing.assert_allclose(nuplan.savgol_filter(t**2, 5, 2, deriv=1, delta=0.1), 2 * t, atol=1e-9)
-    np.testing.assert_allclose(nuplan.savgol_filter(t**2, 5, 3, deriv=2, delta=0.1), 2.0, atol=1e-6)
+    np.testing.assert_allclose(comfort.savgol_filter(t**2, 5, 2, deriv=1, delta=0.1), 2 * t, atol=1e-9)
+    np.testing.assert_allclose(comfort.savgol_filter(t**2, 5, 3, deriv=2, delta=0.1), 2.0, atol=1e-6)
     # even windows: interior samples are the fit half a sample later (scipy's convention)
-    lin = nuplan.savgol_filter(np.arange(20.0), 8, 2)
+    lin = comfort.savgol_filter(np.arange(20.0), 8, 2)
     np.testing.assert_allclose(lin[:4], np.arange(4.0), atol=1e-9)
     np.testing.assert_allclose(lin[4:16], np.arange(4.0, 16.0) + 0.5, atol=1e-9)
 
 
 def _comfort(ego):
-    return nuplan.ego_is_comfortable(ego, DT, PACIFICA)
+    return comfort.ego_is_comfortable(ego, DT, PACIFICA)
 
 
 @pytest.mark.parametrize("ax, ok", [(2.39, True), (2.41, False), (-4.04, True), (-4.06, False)])
@@ -447,9 +447,9 @@ def _bump(T: int = 151, width: int = 12) -> np.ndarray:
 
 
 @pytest.mark.parametrize("check, bound, column, offset, period", [
-    ("lon_jerk", nuplan.MAX_ABS_LON_JERK, StateIdx.AX, 0.0, 1.8),
+    ("lon_jerk", comfort.MAX_ABS_LON_JERK, StateIdx.AX, 0.0, 1.8),
     # the offset keeps |a| away from 0 and the lateral acceleration below its bound
-    ("jerk", nuplan.MAX_ABS_JERK, StateIdx.AY, 2.45, 1.2),
+    ("jerk", comfort.MAX_ABS_JERK, StateIdx.AY, 2.45, 1.2),
 ])
 def test_comfort_jerks_on_both_sides(check, bound, column, offset, period):
     # the filters are linear: scale an oscillation so that its jerk lands just below / above the bound
@@ -471,8 +471,8 @@ def test_comfort_yaw_accel_on_both_sides():
         return _comfort(states(np.arange(151.0), yaw=scale * _bump(width=20)))
 
     unit = make(1.0).extremes["yaw_accel"]
-    below = make(0.995 * nuplan.MAX_ABS_YAW_ACCEL / unit)
-    above = make(1.005 * nuplan.MAX_ABS_YAW_ACCEL / unit)
+    below = make(0.995 * comfort.MAX_ABS_YAW_ACCEL / unit)
+    above = make(1.005 * comfort.MAX_ABS_YAW_ACCEL / unit)
     assert below.checks["yaw_accel"] and not above.checks["yaw_accel"]
 
 

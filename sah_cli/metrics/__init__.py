@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from sah_cli.metrics import aggregate, interplan, nuplan
+from sah_cli.metrics import aggregate, comfort, interplan, nuplan
 from sah_cli.metrics.frames import build_index, ego_footprint, ego_frames, path_lookup
 from sah_cli.scenario.scenario import Scenario
 from sah_cli.sim.types import PACIFICA, SimRun
@@ -77,7 +77,7 @@ def evaluate(scenario: Scenario, run: SimRun, *, benchmark: str) -> dict[str, fl
     ddc = nuplan.driving_direction_compliance(scenario.map, frames)
     prog = nuplan.ego_progress_along_expert_route(index, frames.path, expert)
     slc = nuplan.speed_limit_compliance(scenario.map, frames)
-    comfort = nuplan.ego_is_comfortable(run.ego, run.dt, PACIFICA)
+    comfortable = comfort.ego_is_comfortable(run.ego, run.dt, PACIFICA)
     out = {
         "no_ego_at_fault_collisions": coll.score,
         "drivable_area_compliance": dac.score,
@@ -86,7 +86,7 @@ def evaluate(scenario: Scenario, run: SimRun, *, benchmark: str) -> dict[str, fl
         "time_to_collision_within_bound": ttc.score,
         "ego_progress_along_expert_route": prog.ratio,
         "speed_limit_compliance": slc.score,
-        "ego_is_comfortable": comfort.score,
+        "ego_is_comfortable": comfortable.score,
         "lane_changes_to_goal": nan,
         "ego_sorts_obstacle": nan,
     }
