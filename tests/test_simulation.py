@@ -400,7 +400,10 @@ def test_av2_split_runs_real_logs_and_reports_a_broken_folder(tmp_path, capsys):
 def _sah_process(args: list[str], cache_dir) -> subprocess.Popen:
 
     env = dict(os.environ, SAH_CACHE_DIR=str(cache_dir))
-    code = "import sys; from sah_cli.cli.main import main; sys.exit(main())"
+    # Ctrl-C as in a terminal: a test suite started in the background (nohup, `cmd &` in a script)
+    # inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler of its own
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from sah_cli.cli.main import main; sys.exit(main())")
     return subprocess.Popen([sys.executable, "-c", code, *args], env=env, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -447,10 +450,15 @@ def _interrupt(gated, cache_dir, out: Path, sig: int) -> tuple[int, str]:
     (gate / "open").unlink(missing_ok=True)
     proc = _sah_process([*gated["args"], "--out", str(out)], cache_dir)
     rows = out / "rows"
-    _wait_for(lambda: len(list(rows.glob("*.json"))) >= 2 and len(list(gate.glob("*.held"))) >= 2, proc,
-              "two finished rows and two scenarios held at the gate")
-    os.killpg(proc.pid, sig)
-    _, err = proc.communicate(timeout=300)
+    try:
+        _wait_for(lambda: len(list(rows.glob("*.json"))) >= 2 and len(list(gate.glob("*.held"))) >= 2, proc,
+                  "two finished rows and two scenarios held at the gate")
+        os.killpg(proc.pid, sig)
+        _, err = proc.communicate(timeout=300)
+    finally:  # a failed check must not leave the run behind, held at the gate for the next test
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
     names = sorted(p.name for p in rows.glob("*.json"))
     assert names == sorted(f"{sid.replace('/', '__')}.json" for sid in gated["free"])
     for path in rows.glob("*.json"):  # every row file on disk is whole
