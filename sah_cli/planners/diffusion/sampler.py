@@ -114,26 +114,10 @@ def sample_actions(model: DiffusionProposalModel, schedule: NoiseSchedule, histo
     """
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    if model.cfg.T != schedule.T:
-        raise ValueError(f"model T = {model.cfg.T} differs from schedule T = {schedule.T}")
     device = next(model.parameters()).device
-    hist, _ = _as_tensor(history)
-    hist = _batch(hist.to(device=device, dtype=torch.float32), num_samples, 3, "history")
-    shape = (num_samples, model.cfg.future_poses, 3)
     noise_device = generator.device if generator is not None else device
-    x = torch.randn(shape, generator=generator, device=noise_device).to(device)
-    ts = schedule.timesteps(steps)
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            for i, t in enumerate(ts):
-                t_prev = ts[i + 1] if i + 1 < len(ts) else -1
-                eps = model(hist, x, torch.full((num_samples,), t, dtype=torch.long, device=device))
-                x = schedule.ddim_step(x, eps, t, t_prev, eta=eta, generator=generator).prev_sample
-    finally:
-        model.train(was_training)
-    return x
+    x = torch.randn((num_samples, model.cfg.future_poses, 3), generator=generator, device=noise_device).to(device)
+    return denoise_from(model, schedule, history, x, schedule.timesteps(steps), eta=eta, generator=generator)
 
 
 def sample_proposals(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray,
@@ -199,8 +183,7 @@ def denoise_from(model: DiffusionProposalModel, schedule: NoiseSchedule, history
     """DDIM from a noisy batch ``x`` ``[N, 16, 3]`` at ``timesteps[0]`` down the descending ``timesteps``
     to the clean sample (the last step lands on t = -1).
 
-    Same loop as :func:`sample_actions` from a given starting point; no gradients, the model's
-    mode is restored.
+    :func:`sample_actions` is this loop from pure noise; no gradients, the model's mode is restored.
     """
     if not timesteps or any(b >= a for a, b in zip(timesteps, timesteps[1:])) or timesteps[0] >= schedule.T \
             or timesteps[-1] < 0:
