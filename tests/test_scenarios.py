@@ -236,6 +236,25 @@ def test_test14_hard_reads_its_list_and_generates_only_those(tmp_path, monkeypat
     assert "sah scenarios --split test14-hard --mine" in err
 
 
+def test_the_shipped_test14_hard_list_matches_the_current_generator_and_miner(tmp_path):
+    # a generator or PDM-Closed change that needs a re-mine fails here, not on a user's first run
+    from sah_cli.experiments import mining
+    from sah_cli.types import NUPLAN_TYPES
+
+    path = mining.default_list_path()
+    data = mining.read_list(path)
+    mining.check_list(data, path, mining.POOL_PER_TYPE, mining.KEEP_PER_TYPE, NUPLAN_TYPES)
+    ids = [s["id"] for s in data["scenarios"]]
+    assert len(ids) == len(set(ids)) == 14 * mining.KEEP_PER_TYPE
+    assert all(sum(s["type"] == t for s in data["scenarios"]) == mining.KEEP_PER_TYPE for t in NUPLAN_TYPES)
+    pool = {sid: (t, seed) for sid, t, seed in splits_mod.split_spec("test14-hard-pool").entries()}
+    assert set(ids) <= set(pool)
+    # a few of the listed scenarios regenerate with exactly the listed digest
+    for s in data["scenarios"][::70]:
+        t, seed = pool[s["id"]]
+        assert generate(t, s["id"], seed).digest == s["digest"]
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"generator_version": "gen-0"}, "made with generator gen-0, the current one is " + splits_mod.GENERATOR_VERSION),
     ({"miner_config_hash": "0123456789ab"}, "made with PDM-Closed config hash 0123456789ab"),
