@@ -128,6 +128,15 @@ def test_idm_kernel_matches_the_formula():
     assert acc[0] == pytest.approx(1.0 - (5.0 / 12.0) ** 4)
     assert acc[1] == pytest.approx(0.0)
     assert acc[2] == -2.0  # clipped at the comfortable deceleration
+    # nuPlan's IDMPolicy: s* is not clamped (here below s0 behind a much faster lead), the gap is
+    # floored at s0 = 1 m
+    v, v_lead, gap = 2.0, 12.0, 3.0
+    s_star = 1.0 + v * 1.5 + v * (v - v_lead) / (2.0 * np.sqrt(2.0))
+    assert s_star < 1.0
+    got = idm_acceleration(np.array([v]), np.array([10.0]), np.array([gap]), np.array([v_lead]), cfg)[0]
+    assert got == pytest.approx(1.0 - (v / 10.0) ** 4 - (s_star / gap) ** 2)
+    close = idm_acceleration(np.array([0.5, 0.5]), np.array([10.0, 10.0]), np.array([0.2, 1.0]), np.zeros(2), cfg)
+    assert close[0] == close[1]
 
 
 def test_nonreactive_replays_the_log_exactly():
@@ -142,12 +151,15 @@ def test_nonreactive_replays_the_log_exactly():
     ])
     frames = run(build_observation("nonreactive"), sc)
     assert len(frames) == n - HISTORY_STEPS
+    standing = sc.agents.states.copy()
+    standing[2, :, 3:5] = 0.0  # interPlan reports its scripted pedestrians with velocity 0
     for k, fr in enumerate(frames):
         t = HISTORY_STEPS + k
         m = sc.agents.valid[:, t]
         np.testing.assert_array_equal(fr.ids, sc.agents.ids[m])
-        np.testing.assert_array_equal(fr.states, sc.agents.states[m, t])
-    assert 3 not in frames[0].ids and 3 in frames[-1].ids  # the scripted pedestrian exactly as logged
+        np.testing.assert_array_equal(fr.states, standing[m, t])
+    assert 3 not in frames[0].ids and 3 in frames[-1].ids  # the scripted pedestrian where the log has it
+    assert np.abs(sc.agents.states[2, -1, 3:5]).max() > 0.9  # (the log has it walking)
 
 
 def test_reactive_agent_follows_its_lane_at_the_speed_limit():
@@ -162,6 +174,55 @@ def test_reactive_agent_follows_its_lane_at_the_speed_limit():
     np.testing.assert_allclose(st[:, 2], 0.0, atol=1e-9)
     # progress is the forward-Euler integral of the speed
     np.testing.assert_allclose(np.diff(st[:, 0]), speed[:-1] * DT, atol=1e-9)
+
+
+def chain_road(k: int = 14, seg: float = 30.0, limit: float = 15.0) -> RoadMap:
+    """``k`` lanes of ``seg`` metres end to end along y = 0 (ids 1..k), each its own roadblock."""
+    lanes = {i + 1: straight_lane(i + 1, 0.0, i * seg, (i + 1) * seg, 100 + i, limit,
+                                  predecessors=(i,) if i else (), successors=(i + 2,) if i < k - 1 else ())
+             for i in range(k)}
+    return RoadMap("chain", lanes, {100 + i: Roadblock(100 + i, (i + 1,)) for i in range(k)})
+
+
+def test_reactive_agent_treats_the_end_of_its_path_as_a_stopped_obstacle():
+    # nuPlan's agent plans its route lane by lane, keeping 20 m + v_target x 1.5 s ahead, and on a
+    # free road its lead is the end of that path at speed 0: on short lanes it cruises well below
+    # the limit. Its initial speed is the norm of its logged velocity, whatever its direction.
+    n = num_steps(20.0)
+    car = agent(n, 10.0, 0.0, yaw=0.0, v=12.0, lanes=tuple(range(1, 15)))
+    car["states"][:, 4] = 3.0  # a lateral velocity component: the start speed is hypot(12, 3)
+    sc = make(chain_road(), ego_log(n, 0.0, 20.0, v=10.0), [car], route=(100,))
+    obs = build_observation("reactive")
+    frames = run(obs, sc)
+    v = np.array([np.hypot(*state_of(fr, 1)[3:5]) for fr in frames])
+    assert v[0] == pytest.approx(np.hypot(12.0, 3.0))
+    assert np.all(v[100:] < 11.0) and np.all(v[100:] > 8.0)  # the limit is 15 m/s
+    assert obs._paths.length[0] - obs._s[0] >= 20.0 + 15.0 * 1.5 - 1.0
+    # a path that ends at the map edge is no obstacle (the agent leaves the scene there)
+    sc = make(two_lane_road(limit=15.0), ego_log(n, 0.0, WIDTH, v=10.0), [agent(n, 10.0, 0.0, v=12.0, lanes=(1,))])
+    v_edge = np.array([np.hypot(*state_of(fr, 1)[3:5]) for fr in run(build_observation("reactive"), sc)])
+    assert v_edge[-1] > 14.0
+
+
+def test_reactive_lead_gap_is_measured_from_the_footprint_and_replayed_leads_stand():
+    # nuPlan: the distance to the lead is taken from the agent's projected footprint (its box plus
+    # v x headway ahead), and a lead that is not an IDM agent or the ego (here a replayed cyclist
+    # riding away at 5 m/s) counts as standing
+    n = num_steps(2.0)
+    car = agent(n, 20.0, 0.0, v=10.0, lanes=(1,))
+    bike = agent(n, 80.0, 0.0, v=5.0, kind=AgentType.BICYCLE, size=(2.0, 0.8, 1.5))
+    sc = make(two_lane_road(limit=15.0), ego_log(n, 0.0, WIDTH, v=10.0), [car, bike])
+    frames = run(build_observation("reactive"), sc, steps=1)
+    acc = (np.hypot(*state_of(frames[1], 1)[3:5]) - 10.0) / DT
+    bumper_gap = (80.0 - 1.0) - (20.0 + 2.4)
+    cfg = IDMConfig()
+    expected = idm_acceleration(np.array([10.0]), np.array([15.0]), np.array([bumper_gap - 10.0 * 1.5]),
+                                np.zeros(1), cfg)[0]
+    assert acc == pytest.approx(expected, abs=1e-9)
+    assert -1.0 < expected < -0.5  # (with the cyclist's speed, or from the bumper, it would not brake)
+    for gap, v_lead in ((bumper_gap - 15.0, 5.0), (bumper_gap, 0.0)):
+        other = idm_acceleration(np.array([10.0]), np.array([15.0]), np.array([gap]), np.array([v_lead]), cfg)[0]
+        assert other > expected + 0.5
 
 
 def test_reactive_agent_stops_behind_a_stopped_ego():
@@ -190,7 +251,8 @@ def test_reactive_agent_stops_at_a_red_connector_and_goes_on_green():
     v = np.array([np.hypot(*state_of(fr, 1)[3:5]) for fr in frames])
     front = x + 2.4
     assert front[:green_at + 1].max() <= 100.0 - 0.9  # waits before the connector start (s0 = 1 m)
-    assert v[green_at] < 0.05
+    # nuPlan measures the gap from the agent's footprint (its box + v x 1.5 s): it creeps up to the line
+    assert np.all(np.diff(v[40:green_at + 1]) < 0) and v[green_at] < 0.3 and front[green_at] > 97.5
     assert front[-1] > 125.0  # through the junction after the green
 
 
@@ -209,11 +271,15 @@ def test_agents_beyond_100m_are_removed_for_good():
     assert last_x - (10.0 + PACIFICA.rear_axle_to_center) == pytest.approx(100.0, abs=1.2)
 
 
-def _merge_scene(behavior: Behavior, n: int, ego_x: float = 58.0, seed: int = 0) -> tuple[Scenario, np.ndarray]:
-    """Agent in lane 1 at 10 m/s; the ego beside-ahead in lane 2, heading 0.15 rad towards lane 1."""
+def _merge_scene(behavior: Behavior, n: int, ego_x: float = 58.0, seed: int = 0,
+                 own: Behavior | None = None) -> tuple[Scenario, np.ndarray]:
+    """Agent in lane 1 at 10 m/s; the ego beside-ahead in lane 2, heading 0.15 rad towards lane 1.
+    ``behavior``: the scenario's letter; ``own``: the agent's own behaviour (default: the letter,
+    as our recipes give spawned traffic)."""
     yaw = -0.15
     ego = ego_log(n, ego_x, WIDTH, yaw=yaw, v=10.0)
-    return make(two_lane_road(), ego, [agent(n, 50.0, 0.0, v=10.0, lanes=(1,), behavior=behavior)], seed=seed), ego
+    car = agent(n, 50.0, 0.0, v=10.0, lanes=(1,), behavior=behavior if own is None else own)
+    return make(two_lane_road(), ego, [car], seed=seed, behavior=behavior), ego
 
 
 def _speeds(name: str, behavior: Behavior, steps: int = 5, **kw) -> np.ndarray:
@@ -230,6 +296,34 @@ def test_interplan_assertive_keeps_going_cautious_yields_to_a_merging_ego():
     # nuPlan's agents ignore the footprint; an ego behind the agent is ignored by everyone
     np.testing.assert_allclose(_speeds("reactive", Behavior.CAUTIOUS), 10.0)
     np.testing.assert_allclose(_speeds("interplan", Behavior.CAUTIOUS, ego_x=40.0), 10.0)
+    # a scenario without a letter takes interPlan's default, ASSERTIVE (configurable)
+    np.testing.assert_allclose(_speeds("interplan", Behavior.DEFAULT), 10.0)
+    sc, _ = _merge_scene(Behavior.DEFAULT, num_steps(3.0))
+    frames = run(build_observation("interplan", default_behavior="cautious"), sc, steps=5)
+    np.testing.assert_allclose([np.hypot(*state_of(fr, 1)[3:5]) for fr in frames], cautious)
+    with pytest.raises(ValueError, match="default_behavior"):
+        build_observation("interplan", default_behavior="polite")
+
+
+def _follow_speeds(letter: Behavior, own: Behavior, steps: int = 30) -> np.ndarray:
+    """A car in lane 1 at 10 m/s, 30 m behind the ego driving 5 m/s in the same lane."""
+    n = num_steps(5.0)
+    car = agent(n, 20.0, 0.0, v=10.0, lanes=(1,), behavior=own)
+    sc = make(two_lane_road(), ego_log(n, 50.0, 0.0, v=5.0), [car], behavior=letter)
+    frames = run(build_observation("interplan"), sc, steps=steps)
+    return np.array([np.hypot(*state_of(fr, 1)[3:5]) for fr in frames])
+
+
+def test_interplan_cautious_mark_treats_the_ego_ahead_as_stopped_only_on_marked_cars():
+    # side by side: a car individually marked CAUTIOUS (interPlan's extra_agents_to_spawn) and cars
+    # carrying the scenario's letter (interPlan's density traffic, per-agent DEFAULT)
+    marked = _follow_speeds(Behavior.ASSERTIVE, Behavior.CAUTIOUS)
+    plain = _follow_speeds(Behavior.ASSERTIVE, Behavior.ASSERTIVE)
+    letter_only = _follow_speeds(Behavior.CAUTIOUS, Behavior.CAUTIOUS)
+    np.testing.assert_allclose(plain, letter_only)  # the letter alone never changes the ego's speed
+    assert marked[-1] < plain[-1] - 0.5  # the marked car brakes harder: the ego counts as standing
+    # the marked car's deceleration is the IDM of a stopped lead at the same gap
+    assert marked[1] == pytest.approx(10.0 - 0.2, abs=1e-9)  # clipped at -2 m/s^2
 
 
 def test_interplan_mixed_is_deterministic_for_a_seed():
@@ -268,7 +362,8 @@ def test_triggered_pedestrian_waits_for_the_ego_then_crosses():
     present = np.array([1 in fr.ids for fr in frames])
     assert not present[:k0].any() and present[k0:].all()
     steps = int(round(9.0 / DT))
-    np.testing.assert_allclose(state_of(frames[k0], 1), [120.0, -3.0, np.pi / 2, 0.0, 1.0], atol=1e-9)
+    # interPlan reports its scripted pedestrians standing (velocity 0) while they walk
+    np.testing.assert_allclose(state_of(frames[k0], 1), [120.0, -3.0, np.pi / 2, 0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(state_of(frames[k0 + steps // 2], 1)[:2], [120.0, 1.5], atol=1e-9)
     np.testing.assert_allclose(state_of(frames[k0 + steps], 1), [120.0, 6.0, np.pi / 2, 0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(state_of(frames[-1], 1)[:2], [120.0, 6.0])
@@ -323,8 +418,9 @@ def test_interplan_world_reproduces_the_jaywalkers_of_the_log(small_interplan):
         for r in scripted:
             st = state_of(fr, int(ag.ids[r]))
             assert (st is not None) == bool(ag.valid[r, HISTORY_STEPS + k]), (k, r)
-            if st is not None:
-                np.testing.assert_allclose(st, ag.states[r, HISTORY_STEPS + k], atol=1e-6)
+            if st is not None:  # where the log has it, reported standing
+                np.testing.assert_allclose(st[:3], ag.states[r, HISTORY_STEPS + k, :3], atol=1e-6)
+                np.testing.assert_array_equal(st[3:], [0.0, 0.0])
     for t in ("low_traffic_density", "high_traffic_density", "overtake"):
         assert _idm_overlaps(by_type[t], "interplan") == []
 

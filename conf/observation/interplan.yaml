@@ -7,3 +7,4 @@ config:
   accel_max: 1.0
   decel_max: 2.0
   radius: 100.0
+default_behavior: assertive  # interPlan's IDM_agents_behavior for scenarios without a letter (the special types)

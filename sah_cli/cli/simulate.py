@@ -49,12 +49,14 @@ def controller_name(cfg: DictConfig) -> str:
 def build_tasks(cfg: DictConfig, rows: list[dict], cache: Path) -> list:
     from sah_cli.experiments.runner import Task, config_hash
     from sah_cli.scenario.splits import cache_file
+    from sah_cli.sim.observations import AGENTS_VERSION
 
     planner = OmegaConf.to_container(cfg.planner, resolve=True)
     observation = OmegaConf.to_container(cfg.observation, resolve=True)
     controller = controller_name(cfg)
     key = {"planner": planner, "observation": observation, "controller": controller,
-           "max_steps": cfg.max_steps, "seed": cfg.seed, "logs": bool(cfg.logs), "viz": bool(cfg.viz)}
+           "max_steps": cfg.max_steps, "seed": cfg.seed, "logs": bool(cfg.logs), "viz": bool(cfg.viz),
+           "agents": AGENTS_VERSION}
     out = Path(cfg.out)
     # the scenario's content digest is part of the key: a row simulated on a scenario that has
     # since been regenerated differently (another generator version) is not reused on resume

@@ -377,10 +377,12 @@ class TraceJob:
 
     def key(self, digest: str) -> str:
         from sah_cli.experiments.runner import config_hash
+        from sah_cli.sim.observations import AGENTS_VERSION
 
         return config_hash({"planner": self.planner, "observation": self.observation, "controller": self.controller,
                             "max_steps": self.max_steps, "seed": self.seed, "threads": self.threads,
-                            "scenario": self.scenario.id, "digest": digest, "version": TRACE_VERSION})
+                            "scenario": self.scenario.id, "digest": digest, "version": TRACE_VERSION,
+                            "agents": AGENTS_VERSION})
 
 
 def trace_path(out: Path, planner: str, scenario: str) -> Path:

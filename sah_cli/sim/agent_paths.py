@@ -36,7 +36,8 @@ class AgentPaths:
         self.length = np.full(n, spacing)
         self.stop_s = np.full((n, 1), np.inf)
         self.stop_col = np.full((n, 1), -1, np.int64)
-        self.dead_end = np.zeros(n, bool)
+        self.dead_end = np.zeros(n, bool)  # route planning found no successor to append
+        self.at_edge = np.zeros(n, bool)  # the path's last lane has no successor: it ends at the map edge
         self._curv: dict[int, float] = {}
 
     @property
@@ -68,8 +69,7 @@ class AgentPaths:
             self._grow(max(n, 2 * self.capacity))
         self.x[i, :n], self.y[i, :n] = x, y
         self.tx[i, :n], self.ty[i, :n] = np.cos(hu), np.sin(hu)
-        limit = np.array([self.map.lanes[lid].speed_limit for lid in path.lanes])
-        limit = np.where(np.isfinite(limit) & (limit > 0), limit, self.cfg.target_velocity)
+        limit = np.array([self.lane_limit(lid) for lid in path.lanes])
         self.vlim[i, :n] = limit[path.lane_pos[seg]]
         self.lane[i, :n] = lane_ids
         self.roadblock[i, :n] = [self.map.lanes[lid].roadblock for lid in lane_ids]
@@ -78,6 +78,8 @@ class AgentPaths:
             arr[i, n:] = arr[i, n - 1]
         self.npts[i] = n
         self.length[i] = (n - 1) * self.ds
+        self.at_edge[i] = not any(s in self.map.lanes and self.map.lanes[s].lane_type != LaneType.BIKE
+                                  for s in self.map.lanes[lanes[-1]].successors)
         stops = [(path.lane_start[lid], self.group_col[self.map.lanes[lid].light_group]) for lid in path.lanes
                  if self.map.lanes[lid].light_group in self.group_col]
         if len(stops) > self.stop_s.shape[1]:
@@ -118,12 +120,23 @@ class AgentPaths:
         options = [s for s in succ if allowed(s)] or succ
         return min(options, key=lambda s: (self._curvature(s), s))
 
-    def extend(self, i: int, min_length: float, lights: dict[int, int]) -> None:
-        """Append successors until the path is at least ``min_length`` long (or marks a dead end)."""
+    def lane_limit(self, lid: int) -> float:
+        """A lane's speed limit, ``cfg.target_velocity`` where it has none [m/s]."""
+        limit = self.map.lanes[lid].speed_limit
+        return float(limit) if np.isfinite(limit) and limit > 0 else self.cfg.target_velocity
+
+    def end_limit(self) -> Array:
+        """``[N]`` speed limit of the last lane of every path: nuPlan's IDM target speed [m/s]."""
+        return self.vlim[np.arange(len(self.npts)), self.npts - 1]
+
+    def extend(self, i: int, s: float, lights: dict[int, int]) -> None:
+        """nuPlan's route planning of agent ``i`` at progress ``s``: while less than
+        ``min_path_ahead + v_target * headway`` of path remains (``v_target``: the last lane's
+        limit), append one successor lane; a lane without successors marks a dead end."""
         lanes = list(self.lanes[i])
-        total = sum(self.map.lanes[lid].length for lid in lanes)
+        total = float(self.length[i])  # the resampled length, as needs_extension measures it
         changed = False
-        while total < min_length:
+        while total - s < self.cfg.min_path_ahead + self.lane_limit(lanes[-1]) * self.cfg.headway:
             nxt = self.next_lane(i, lanes, lights)
             if nxt is None:
                 self.dead_end[i] = True
@@ -133,6 +146,10 @@ class AgentPaths:
             changed = True
         if changed:
             self.set_lanes(i, lanes)
+
+    def needs_extension(self, s: Array) -> np.ndarray:
+        """``[N]`` paths with less than nuPlan's minimum ahead of progress ``s`` ``[N]`` (dead ends excluded)."""
+        return ~self.dead_end & (self.length - s < self.cfg.min_path_ahead + self.end_limit() * self.cfg.headway)
 
     # ------------------------------------------------------------------ batched queries
     def flat(self, idx: np.ndarray) -> np.ndarray:

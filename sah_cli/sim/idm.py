@@ -25,27 +25,31 @@ class IDMConfig:
     decel_max: float = 2.0  # IDM b, also the lower acceleration clip [m/s^2]
     exponent: float = 4.0  # IDM delta
     radius: float = 100.0  # agents farther than this from the ego are removed for good [m]
-    lookahead: float = 80.0  # lead search range ahead of the front bumper [m]
+    lookahead: float = 400.0  # cap of the lead search ahead of the front bumper (nuPlan: the whole path) [m]
     path_spacing: float = 1.0  # resampling of the agent paths [m]
-    min_path_ahead: float = 20.0  # extend a path once less than lookahead + this remains [m]
+    min_path_ahead: float = 20.0  # nuPlan minimum_path_length: keep this + v_target * headway ahead [m]
     expanded_horizon: float = 3.0  # interPlan's ego_expanded constant-velocity horizon [s]
 
 
 # ---------------------------------------------------------------------------- kernels
 def idm_acceleration(v: Array, v_target: Array, gap: Array, v_lead: Array, cfg: IDMConfig) -> Array:
-    """IDM acceleration (Treiber et al. 2000), clipped to ``[-decel_max, accel_max]``.
+    """IDM acceleration as nuPlan's ``IDMPolicy`` computes it, clipped to ``[-decel_max, accel_max]``.
+
+    ``s* = s0 + v T + v (v - v_lead) / (2 sqrt(a b))`` with no clamp (nuPlan's; s* may go below s0
+    behind a faster lead) and the gap floored at ``s0`` (nuPlan's guard against a zero division).
 
     Args:
-        v, v_target, gap, v_lead: ``[N]`` speed [m/s], desired speed [m/s], bumper-to-bumper gap
-            to the lead (``inf``: free road) [m] and the lead's speed along the path [m/s].
+        v, v_target, gap, v_lead: ``[N]`` speed [m/s], desired speed [m/s], gap to the lead as
+            nuPlan measures it (from the agent's projected footprint, see
+            :mod:`sah_cli.sim.observations`; ``inf``: nothing ahead) [m] and the lead's speed
+            along the path [m/s].
     Returns:
         ``[N]`` acceleration [m/s^2].
     """
     a, b = cfg.accel_max, cfg.decel_max
-    # s* = s0 + max(0, v T + v dv / (2 sqrt(a b)))
-    s_star = cfg.min_gap + np.maximum(v * cfg.headway + v * (v - v_lead) / (2.0 * np.sqrt(a * b)), 0.0)
+    s_star = cfg.min_gap + v * cfg.headway + v * (v - v_lead) / (2.0 * np.sqrt(a * b))
     free = (v / np.maximum(v_target, 0.1)) ** cfg.exponent
-    interaction = (s_star / np.maximum(gap, 1e-3)) ** 2
+    interaction = (s_star / np.maximum(gap, cfg.min_gap)) ** 2
     return np.clip(a * (1.0 - free - interaction), -b, a)
 
 
@@ -84,7 +88,7 @@ def candidate_pairs(win_x: Array, win_y: Array, centres: Array, radii: Array, ha
 
 def lead_search(win_x: Array, win_y: Array, win_tx: Array, win_ty: Array, win_s: Array, spacing: float,
                 s_front: Array, half_width: Array, points: Array, velocity: Array, candidate: np.ndarray,
-                lookahead: float, stride: int = 4) -> tuple[Array, Array, np.ndarray]:
+                s_end: Array, stride: int = 4) -> tuple[Array, Array, np.ndarray]:
     """Nearest object in each agent's corridor (its path ahead buffered by half its width).
 
     Every candidate object's points are put in path coordinates (arc length, lateral) by
@@ -97,6 +101,8 @@ def lead_search(win_x: Array, win_y: Array, win_tx: Array, win_ty: Array, win_s:
         s_front: ``[N]`` front-bumper arc length; half_width: ``[N]`` [m].
         points: ``[M, P, 2]`` object outline points; velocity: ``[M, 2]`` global velocities.
         candidate: ``[N, M]`` pairs to test.
+        s_end: ``[N]`` arc length where each agent's path (its search range) ends: an object that
+            starts beyond it is not on the path.
     Returns:
         (gap ``[N]`` [m] (``inf``: none), lead speed along the path ``[N]`` [m/s], lead object
         index ``[N]`` (-1: none)).
@@ -122,7 +128,7 @@ def lead_search(win_x: Array, win_y: Array, win_tx: Array, win_ty: Array, win_s:
     lat = (py - oy) * otx - (px - ox) * oty
     s_min = s.min(1)
     sf, hw = s_front[ii], half_width[ii]
-    hit = (s.max(1) > sf) & (lat.max(1) >= -hw) & (lat.min(1) <= hw) & (s_min < sf + lookahead)
+    hit = (s.max(1) > sf) & (lat.max(1) >= -hw) & (lat.min(1) <= hw) & (s_min < s_end[ii])
     if not hit.any():
         return gap, np.zeros(n), np.full(n, -1, np.int64)
     ii, jj, g = ii[hit], jj[hit], np.maximum(s_min[hit] - sf[hit], 0.0)
@@ -187,11 +193,13 @@ class EgoGeometry:
                          np.array([params.length / 2.0]), np.array([params.width / 2.0]))[0]
         return EgoGeometry(cx, cy, c, s, corners, vx, np.array([c * vx - s * vy, s * vx + c * vy]))
 
-    def stretched(self, extra: float, params: VehicleParameters = PACIFICA) -> Array:
-        """``[4, 2]`` corners of the box stretched forward by ``extra`` metres (rear bumper fixed)."""
+    def stretched(self, extra: float, cap: float = 0.0, params: VehicleParameters = PACIFICA) -> Array:
+        """``[4, 2]`` corners of the box stretched forward by ``extra`` metres, plus ``cap`` metres
+        beyond both ends (a square buffer cap); ``cap = 0`` keeps the rear bumper fixed."""
         h = extra / 2.0
         return oriented_boxes(np.array([self.cx + h * self.c]), np.array([self.cy + h * self.s]), np.array([self.c]),
-                      np.array([self.s]), np.array([params.length / 2.0 + h]), np.array([params.width / 2.0]))[0]
+                              np.array([self.s]), np.array([params.length / 2.0 + h + cap]),
+                              np.array([params.width / 2.0]))[0]
 
 
 def ego_box(ego_state: Array, params: VehicleParameters = PACIFICA) -> Array:

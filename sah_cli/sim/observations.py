@@ -43,8 +43,13 @@ from sah_cli.sim.idm import (
     oriented_boxes,
     overlap_one_many,
 )
-from sah_cli.sim.types import AgentFrame
+from sah_cli.sim.types import PACIFICA, AgentFrame
 from sah_cli.types import AgentType, Behavior, LaneType, LightState, StateIdx
+
+
+# Bumped whenever a world's behaviour changes, so that stored result rows simulated with the old
+# agents are not reused on resume (it is part of sah simulate's row key).
+AGENTS_VERSION = "agents-2"  # issue 16: nuPlan's longitudinal model, interPlan's letters and pedestrians
 
 
 class Observation(Protocol):
@@ -65,8 +70,24 @@ class Observation(Protocol):
 
 
 # ---------------------------------------------------------------------------- log replay
+def scripted_pedestrians(agents) -> np.ndarray:
+    """``[N]`` bool: interPlan's scripted pedestrians (they start when the ego comes close). interPlan
+    reports their velocity as 0 (interplan_facts.md §1.5), so every world here does too."""
+    return (agents.types == AgentType.PEDESTRIAN) & np.isfinite(agents.trigger_distance)
+
+
+def standing(states: Array, mask: np.ndarray) -> Array:
+    """``states`` ``[..., 5]`` with the velocity of the rows in ``mask`` set to 0 (a copy)."""
+    if not mask.any():
+        return states
+    out = np.array(states, copy=True)
+    out[mask, ..., 3:5] = 0.0
+    return out
+
+
 class LogReplayObservation:
-    """``nonreactive``: the log's valid objects at every iteration (scripted pedestrians as logged)."""
+    """``nonreactive``: the log's valid objects at every iteration (scripted pedestrians where the
+    log has them, reported standing as interPlan reports them)."""
 
     name = "nonreactive"
 
@@ -78,13 +99,14 @@ class LogReplayObservation:
     def initialize(self, scenario: Scenario) -> None:
         self._scenario = scenario
         self._iteration = 0
+        self._states = standing(scenario.agents.states, scripted_pedestrians(scenario.agents))
 
     def observe(self) -> AgentFrame:
         sc = self._scenario
         t = min(HISTORY_STEPS + self._iteration, sc.num_steps - 1)
         ag = sc.agents
         m = ag.valid[:, t]
-        return AgentFrame(ag.ids[m], ag.types[m], ag.size[m], ag.states[m, t])
+        return AgentFrame(ag.ids[m], ag.types[m], ag.size[m], self._states[m, t])
 
     def advance(self, ego_state: np.ndarray, light_states: dict[int, int]) -> None:
         self._iteration += 1
@@ -99,6 +121,8 @@ class _OpenLoop:
     projection of the start point minus that of the rear axle) is below the trigger distance at
     iteration ``k``; from ``k + 1`` on it walks the straight path in ``cross_time`` seconds and then
     stays at its end. Pedestrians the log shows walking at t = 0 keep the logged start time.
+    Scripted pedestrians report a velocity of 0, walking or not (interPlan's), also where they are
+    replayed from the log.
     """
 
     def __init__(self, scenario: Scenario, rows: np.ndarray, scripted: np.ndarray, show_waiting: bool) -> None:
@@ -111,7 +135,7 @@ class _OpenLoop:
         # replayed tracks
         self.rows = rows
         self.ids, self.types, self.size = ag.ids[rows], ag.types[rows], ag.size[rows]
-        self.states, self.valid = ag.states[rows], ag.valid[rows]
+        self.states, self.valid = standing(ag.states[rows], scripted_pedestrians(ag)[rows]), ag.valid[rows]
         # Shape: (R, T, 6, 2) outline points of every replayed object at every log step.
         st = self.states
         self.outline = box_outline(box_corners(st[..., 0], st[..., 1], st[..., 2], self.size[:, None, 0],
@@ -142,9 +166,7 @@ class _OpenLoop:
         frac = np.clip((k - np.nan_to_num(self.p_started)) * self.dt / self.p_cross, 0.0, 1.0)
         frac = np.where(started, frac, 0.0)
         xy = self.p_start + frac[:, None] * (self.p_end - self.p_start)
-        speed = np.where(started & (frac < 1.0), np.hypot(*(self.p_end - self.p_start).T) / self.p_cross, 0.0)
-        states = np.column_stack([xy, self.p_heading, speed * np.cos(self.p_heading),
-                                  speed * np.sin(self.p_heading)])
+        states = np.column_stack([xy, self.p_heading, np.zeros((len(xy), 2))])  # reported standing
         visible = started | self.show_waiting
         return visible, states
 
@@ -215,7 +237,6 @@ class IDMObservation:
         self.trigger_pedestrians = trigger_pedestrians
         self.show_waiting = show_waiting_pedestrians
         self.seed = seed
-        self._window_k = int(np.ceil((self.cfg.lookahead + 2.0) / self.cfg.path_spacing)) + 1
 
     # ------------------------------------------------------------------ set-up
     def initialize(self, scenario: Scenario) -> None:
@@ -233,7 +254,7 @@ class IDMObservation:
         # 1. Who is what: parked vehicles, IDM candidates, replayed objects, scripted pedestrians.
         vehicle = (ag.types == AgentType.VEHICLE) & ag.valid[:, t0]
         frozen = vehicle & (ag.behavior == Behavior.STOPPED)
-        scripted = (ag.types == AgentType.PEDESTRIAN) & np.isfinite(ag.trigger_distance) & self.trigger_pedestrians
+        scripted = scripted_pedestrians(ag) & self.trigger_pedestrians
         replay = (ag.types != AgentType.VEHICLE) & ~scripted
         fr = np.flatnonzero(frozen)
         self._f_ids, self._f_size = ag.ids[fr], ag.size[fr]
@@ -251,7 +272,8 @@ class IDMObservation:
                 snapped.append((int(row), lane))
         self._open = _OpenLoop(scenario, np.flatnonzero(replay), scripted, self.show_waiting)
 
-        # 3. Paths, progress and speed (NaN speeds become the ego speed, as in nuPlan).
+        # 3. Paths, progress and speed: nuPlan's agent starts at its full logged speed (the norm of
+        #    its velocity, whatever its direction); NaN speeds become the ego speed.
         n = len(snapped)
         rows = np.array([r for r, _ in snapped], np.int64)
         self._ids, self._size = ag.ids[rows], ag.size[rows].reshape(n, 3)
@@ -266,12 +288,12 @@ class IDMObservation:
             st = ag.states[row, t0]
             s_lane, _ = project_points(ln.centerline, ln.s, st[None, :2])
             self._s[i] = float(s_lane[0])
-            h = float(np.interp(s_lane[0], ln.s, np.unwrap(ln.headings)))
-            v = st[3] * np.cos(h) + st[4] * np.sin(h)
-            self._v[i] = max(float(v), 0.0) if np.isfinite(v) else max(ego0.speed, 0.0)
-            self._paths.extend(i, self._s[i] + self._needed_ahead()[i], lights0)
-        behavior = np.asarray(ag.behavior[rows], np.int64).reshape(n)
-        self._behavior = np.where(behavior == Behavior.DEFAULT, int(scenario.agent_behavior), behavior)
+            v = float(np.hypot(st[3], st[4]))
+            self._v[i] = v if np.isfinite(v) else max(ego0.speed, 0.0)
+            self._paths.extend(i, self._s[i], lights0)
+        self._behavior = np.asarray(ag.behavior[rows], np.int64).reshape(n)
+        self._file_letter = int(scenario.agent_behavior)
+        self._letter = self._scenario_behavior(scenario)
         self._alive = np.ones(n, bool)
         self._update_pose()
 
@@ -297,9 +319,9 @@ class IDMObservation:
                 best, best_cost = lid, cost
         return best
 
-    def _needed_ahead(self) -> Array:
-        """``[N]`` path length an agent needs ahead of its centre [m]."""
-        return self.cfg.lookahead + self.cfg.min_path_ahead + self._half_length
+    def _scenario_behavior(self, scenario: Scenario) -> int:
+        """The scenario-wide behaviour letter (only interPlan's agents use it)."""
+        return int(scenario.agent_behavior)
 
     def _drop_overlapping(self, ego: EgoGeometry) -> None:
         """Agents whose snapped box overlaps the ego, a replayed object, a parked vehicle or an
@@ -348,40 +370,52 @@ class IDMObservation:
             self._open.iteration += 1
         self._iteration += 1
         if len(self._ids):
-            # nuPlan: extend the route when less than the needed length remains
+            # nuPlan: extend the route lane by lane while less than 20 m + v_target x headway remains
             paths = self._paths
-            need = self._alive & ~paths.dead_end & (paths.length - self._s < self._needed_ahead())
-            for i in np.flatnonzero(need):
-                paths.extend(i, self._s[i] + self._needed_ahead()[i] + 40.0, light_states)
+            for i in np.flatnonzero(self._alive & paths.needs_extension(self._s)):
+                paths.extend(i, self._s[i], light_states)
             # a path without successors ends at the map edge: the agent leaves the scene there
-            self._alive &= ~(paths.dead_end & (self._s >= paths.length))
+            self._alive &= ~((paths.dead_end | paths.at_edge) & (self._s >= paths.length))
             self._update_pose()
         self._remove_far(ego)
 
     def _step_agents(self, ego: EgoGeometry, light_states: dict[int, int]) -> None:
-        """One IDM step of every agent: objects, batched lead search, red lights, integration."""
+        """One IDM step of every agent, as nuPlan's ``IDMAgentManager.propagate_agents``:
+
+        1. the objects: ego entries, the agents (box plus a footprint reaching ``v x headway``
+           ahead along their own path), parked vehicles, replayed objects, scripted pedestrians;
+        2. the lead: the nearest object on the agent's path to go (buffered by half its width), at
+           the distance from the agent's own projected footprint (its bumper gap less
+           ``v x headway``), with the ego's or an IDM agent's speed along the path, 0 for any other
+           object; red connectors on the path are stop lines at speed 0;
+        3. free road: the end of the path is a stopped obstacle (a dead end at the map edge is not:
+           the agent leaves the scene there, see docs/fidelity.md);
+        4. IDM towards the speed limit of the path's last lane, forward Euler.
+        """
         cfg, paths = self.cfg, self._paths
         n = len(self._ids)
-        # 1. Objects: ego entries, the agents (box plus a footprint reaching v * headway ahead
-        #    along their own path), parked vehicles, replayed objects and scripted pedestrians.
+        # 1. Objects.
         corners = self._corners()
-        ex, ey, etx, ety, _ = paths.pose(self._s + self._half_length + self._v * cfg.headway)
+        reach = self._v * cfg.headway
+        ex, ey, etx, ety, _ = paths.pose(self._s + self._half_length + reach)
         hx, hy = -ety * self._half_width, etx * self._half_width
         agent_pts = np.empty((n, 6, 2))
         agent_pts[:, :4] = corners
         agent_pts[:, 4, 0], agent_pts[:, 4, 1] = ex + hx, ey + hy
         agent_pts[:, 5, 0], agent_pts[:, 5, 1] = ex - hx, ey - hy
         e_pts, e_vel = self._ego_objects(ego)
-        _, _, _, ol_states, ol_pts = self._open.current()
+        ol_pts = self._open.current()[4]
         points = np.concatenate([e_pts, agent_pts, self._f_outline, ol_pts])
         nf, no, ne = len(self._f_ids), len(ol_pts), len(e_pts)
         velocity = np.concatenate([e_vel, np.column_stack([self._v * self._tx, self._v * self._ty]),
-                                   np.zeros((nf, 2)), ol_states[:, 3:5]])
+                                   np.zeros((nf + no, 2))])
         present = np.concatenate([np.ones(ne, bool), self._alive, self._f_alive, np.ones(no, bool)])
 
-        # 2. Candidate pairs from the window boxes, then the batched lead search.
+        # 2. Candidate pairs from the window boxes, then the batched lead search over the path to go.
         s_front = self._s + self._half_length
-        wx, wy, wtx, wty, ws = paths.window(s_front - 2.0, self._window_k)
+        s_end = np.minimum(paths.length, s_front + cfg.lookahead)
+        ahead = float(np.max(np.where(self._alive, s_end - s_front, 0.0), initial=0.0))
+        wx, wy, wtx, wty, ws = paths.window(s_front - 2.0, int(np.ceil((ahead + 2.0) / cfg.path_spacing)) + 2)
         centres = points.mean(1)
         radii = np.sqrt(((points - centres[:, None]) ** 2).sum(-1).max(1))
         candidate = candidate_pairs(wx, wy, centres, radii, self._half_width)
@@ -389,22 +423,27 @@ class IDMObservation:
         candidate[np.arange(n), ne + np.arange(n)] = False
         self._ego_rules(ego, corners, candidate)
         gap, v_lead, lead = lead_search(wx, wy, wtx, wty, ws, cfg.path_spacing, s_front, self._half_width,
-                                        points, velocity, candidate, cfg.lookahead)
+                                        points, velocity, candidate, s_end)
         v_lead = self._lead_speed_rule(lead, v_lead)
+        gap = np.maximum(gap - reach, 0.0)  # from the projected footprint (inf stays inf)
 
-        # 3. Red connectors ahead on the path are obstacles at speed 0 (their start is the stop line).
+        # Red connectors ahead on the path are stop lines at speed 0 (their start is the stop line).
         if self._groups:
             state = np.array([light_states.get(g, LightState.UNKNOWN) for g in self._groups], np.int64)
             red = (paths.stop_col >= 0) & (state[np.maximum(paths.stop_col, 0)] == LightState.RED)
             stop = np.where(red & (paths.stop_s >= s_front[:, None] - 0.1), paths.stop_s, np.inf).min(1)
-            stop_gap = np.maximum(stop - s_front, 0.0)
+            stop_gap = np.maximum(stop - s_front - reach, 0.0)
             use_stop = stop_gap < gap
             gap = np.where(use_stop, stop_gap, gap)
             v_lead = np.where(use_stop, 0.0, v_lead)
 
+        # 3. Free road: the path end at speed 0 (nuPlan measures it from the front bumper).
+        free = ~np.isfinite(gap) & ~(paths.dead_end | paths.at_edge)
+        gap = np.where(free, paths.length - s_front, gap)
+        v_lead = np.where(free, 0.0, v_lead)
+
         # 4. IDM with forward Euler (nuPlan): progress with the current speed, then the speed.
-        v_target = paths.vlim.take(paths.flat(self._k))
-        acc = idm_acceleration(self._v, v_target, gap, v_lead, cfg)
+        acc = idm_acceleration(self._v, paths.end_limit(), gap, v_lead, cfg)
         alive = self._alive
         self._s = np.where(alive, self._s + self._v * self._dt, self._s)
         self._v = np.where(alive, np.maximum(self._v + acc * self._dt, 0.0), self._v)
@@ -432,8 +471,10 @@ class IDMObservation:
 class InterPlanObservation(IDMObservation):
     """``interplan``: interPlan's IDM modified agents with behaviours towards ``ego_expanded``.
 
-    ``ego_expanded`` (the ego box stretched by its speed x 3 s) is an extra obstacle for agent
-    ``i`` when:
+    ``ego_expanded`` (the ego box stretched by its speed x 3 s, with square caps of half the ego
+    width at both ends) is an extra obstacle for agent ``i``, by the scenario's behaviour letter
+    (interPlan's ``IDM_agents_behavior``; scenarios without one take ``default_behavior``,
+    interPlan's ASSERTIVE), when:
 
     - the ego is in the agent's lane: never (the ego box alone counts);
     - the ego is in another lane of the agent's roadblock: not when the ego is behind the agent;
@@ -442,17 +483,39 @@ class InterPlanObservation(IDMObservation):
     - the ego is in another roadblock: DEFAULT ignores it, the others keep it unless it already
       overlaps the agent.
 
-    A CAUTIOUS agent whose lead is the ego (box or footprint) takes the ego's speed as 0.
+    An agent individually marked CAUTIOUS (interPlan's ``extra_agents_to_spawn``) whose lead is
+    the ego (box or footprint) takes the ego's speed as 0. Our recipes give the traffic they spawn
+    the scenario's letter (the generator's traffic model drives by it), which interPlan's density
+    traffic does not carry (its per-agent metadata is DEFAULT): so an agent's own CAUTIOUS counts
+    as an individual mark only where it differs from the scenario's letter.
+
+    Args:
+        default_behavior: the letter of scenarios without one (``assertive`` | ``cautious`` |
+            ``mixed`` | ``default``); the other arguments as :class:`IDMObservation`.
     """
 
     name = "interplan"
+
+    def __init__(self, config: IDMConfig | None = None, trigger_pedestrians: bool = True,
+                 show_waiting_pedestrians: bool = False, seed: int | None = None,
+                 default_behavior: str = "assertive") -> None:
+        super().__init__(config, trigger_pedestrians, show_waiting_pedestrians, seed)
+        letters = {b.name.lower(): b for b in (Behavior.ASSERTIVE, Behavior.CAUTIOUS, Behavior.MIXED, Behavior.DEFAULT)}
+        if str(default_behavior).lower() not in letters:
+            raise ValueError(f"observation.default_behavior must be one of {', '.join(letters)}, "
+                             f"got '{default_behavior}'")
+        self.default_behavior = letters[str(default_behavior).lower()]
 
     def initialize(self, scenario: Scenario) -> None:
         self._ego_lane: int | None = None
         super().initialize(scenario)
 
+    def _scenario_behavior(self, scenario: Scenario) -> int:
+        letter = int(scenario.agent_behavior)
+        return int(self.default_behavior) if letter == Behavior.DEFAULT else letter
+
     def _expanded(self, ego: EgoGeometry) -> Array:
-        return ego.stretched(max(ego.speed, 0.0) * self.cfg.expanded_horizon)
+        return ego.stretched(max(ego.speed, 0.0) * self.cfg.expanded_horizon, cap=PACIFICA.width / 2.0)
 
     def _ego_objects(self, ego: EgoGeometry) -> tuple[Array, Array]:
         boxes = np.stack([ego.corners, self._expanded(ego)])
@@ -477,17 +540,21 @@ class InterPlanObservation(IDMObservation):
             same_lane = paths.lane.take(flat) == ego_lane
             same_rb = ~same_lane & (paths.roadblock.take(flat) == self._map.lanes[ego_lane].roadblock)
         other = ~same_lane & ~same_rb
-        b = self._behavior
+        letter = self._letter
         behind = (ego.cx - self._x) * self._tx + (ego.cy - self._y) * self._ty < 0.0
-        yields = (b == Behavior.CAUTIOUS) | (b == Behavior.DEFAULT) | ((b == Behavior.MIXED) & coin)
-        keep = (same_rb & ~behind & yields) | (other & (b != Behavior.DEFAULT))
+        if letter == Behavior.MIXED:
+            yields = coin
+        else:
+            yields = np.full(n, letter in (Behavior.CAUTIOUS, Behavior.DEFAULT))
+        keep = (same_rb & ~behind & yields) | (other & (letter != Behavior.DEFAULT))
         check = np.flatnonzero(keep & other & candidate[:, 1])
         if len(check):
             keep[check] &= ~overlap_one_many(self._expanded(ego), corners[check])
         candidate[:, 1] &= keep
 
     def _lead_speed_rule(self, lead: np.ndarray, v_lead: Array) -> Array:
-        return np.where((self._behavior == Behavior.CAUTIOUS) & (lead >= 0) & (lead <= 1), 0.0, v_lead)
+        marked = (self._behavior == Behavior.CAUTIOUS) & (self._file_letter != Behavior.CAUTIOUS)
+        return np.where(marked & (lead >= 0) & (lead <= 1), 0.0, v_lead)
 
 
 # ---------------------------------------------------------------------------- registry
