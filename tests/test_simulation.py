@@ -358,6 +358,8 @@ def test_sah_simulate_writes_the_run_folder(cache_dir, small_val14, tmp_path, ca
     (["worker=sequential", "worker.threads=0"], "worker.threads must be an integer >= 1"),
     (["planner=idm", "controller=command_replay"], "planner idm stores none"),
     (["controller=nope"], "unknown controller 'nope'"),
+    (["observation=interplan", "observation.default_behavior=polite"],
+     "observation interplan: observation.default_behavior must be one of"),
 ])
 def test_sah_simulate_bad_input(cache_dir, tmp_path, capsys, args, text):
     rc = main(["simulate", "--split", "val14", "split.per_type=1", "split.limit=1", f"cache_dir={cache_dir}",

@@ -20,9 +20,10 @@ def validate_run_config(cfg: DictConfig) -> None:
         raise SahError(f"max_steps must be >= 1, got {cfg.max_steps}")
     if cfg.split.limit is not None and int(cfg.split.limit) < 1:
         raise SahError(f"split.limit must be >= 1, got {cfg.split.limit}")
-    from sah_cli.experiments.runner import check_worker
+    from sah_cli.experiments.runner import check_observation, check_worker
 
     check_worker(OmegaConf.to_container(cfg.worker, resolve=True))  # a dead Ray address fails before generation
+    check_observation(OmegaConf.to_container(cfg.observation, resolve=True))
     if cfg.worker.get("workers") is not None and int(cfg.worker.workers) < 1:
         raise SahError(f"worker.workers must be >= 1, got {cfg.worker.workers}")
 

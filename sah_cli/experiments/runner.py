@@ -84,17 +84,39 @@ def _failed_row(task: Task, error: str, observation: str, town: str = "", wall: 
     return row
 
 
+def observation_params(obs_name: str, observation_cfg: dict) -> dict:
+    """The constructor parameters of world ``obs_name`` from the observation config: the
+    non-reactive world takes none (the observation group's keys are those of the reactive worlds)."""
+    return {} if obs_name == "nonreactive" else {k: v for k, v in observation_cfg.items() if k != "name"}
+
+
+def check_observation(observation_cfg: dict) -> None:
+    """Build the world(s) a run can use once, so that a bad observation value is a one-line error
+    before any scenario runs (``auto``: the interPlan and log-replay worlds).
+
+    Raises:
+        SahError: a value the world rejects.
+    """
+    from sah_cli.sim.observations import build_observation
+
+    name = observation_cfg.get("name", "auto")
+    for world in (("interplan", "nonreactive") if name == "auto" else (name,)):
+        try:
+            build_observation(world, **observation_params(world, observation_cfg))
+        except (TypeError, ValueError) as exc:
+            raise SahError(f"observation {world}: {exc}") from None
+
+
 def build_episode(planner_cfg: dict, observation_cfg: dict, controller: str, sc) -> tuple:
     """What one closed-loop run of scenario ``sc`` needs: (planner, observation name, observation,
-    controller). The observation ``auto`` resolves by scenario type; the non-reactive world takes
-    no parameters (the observation group's keys are those of the reactive worlds)."""
+    controller). The observation ``auto`` resolves by scenario type (:func:`observation_params`)."""
     from sah_cli.planners.registry import build_planner
     from sah_cli.sim.controllers import build_controller
     from sah_cli.sim.observations import build_observation
 
     obs_name = resolve_observation(observation_cfg.get("name", "auto"), sc.type)
-    params = {} if obs_name == "nonreactive" else {k: v for k, v in observation_cfg.items() if k != "name"}
-    return build_planner(planner_cfg, sc), obs_name, build_observation(obs_name, **params), build_controller(controller)
+    observation = build_observation(obs_name, **observation_params(obs_name, observation_cfg))
+    return build_planner(planner_cfg, sc), obs_name, observation, build_controller(controller)
 
 
 def simulate_task(task: Task) -> dict:
