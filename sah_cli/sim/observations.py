@@ -292,8 +292,6 @@ class IDMObservation:
             self._v[i] = v if np.isfinite(v) else max(ego0.speed, 0.0)
             self._paths.extend(i, self._s[i], lights0)
         self._behavior = np.asarray(ag.behavior[rows], np.int64).reshape(n)
-        self._file_letter = int(scenario.agent_behavior)
-        self._letter = self._scenario_behavior(scenario)
         self._alive = np.ones(n, bool)
         self._update_pose()
 
@@ -318,10 +316,6 @@ class IDMObservation:
             if dh < np.pi / 2 and cost < best_cost:
                 best, best_cost = lid, cost
         return best
-
-    def _scenario_behavior(self, scenario: Scenario) -> int:
-        """The scenario-wide behaviour letter (only interPlan's agents use it)."""
-        return int(scenario.agent_behavior)
 
     def _drop_overlapping(self, ego: EgoGeometry) -> None:
         """Agents whose snapped box overlaps the ego, a replayed object, a parked vehicle or an
@@ -508,11 +502,10 @@ class InterPlanObservation(IDMObservation):
 
     def initialize(self, scenario: Scenario) -> None:
         self._ego_lane: int | None = None
+        # the scenario's letter as written (for the CAUTIOUS mark) and as the agents use it
+        self._file_letter = int(scenario.agent_behavior)
+        self._letter = int(self.default_behavior) if self._file_letter == Behavior.DEFAULT else self._file_letter
         super().initialize(scenario)
-
-    def _scenario_behavior(self, scenario: Scenario) -> int:
-        letter = int(scenario.agent_behavior)
-        return int(self.default_behavior) if letter == Behavior.DEFAULT else letter
 
     def _expanded(self, ego: EgoGeometry) -> Array:
         return ego.stretched(max(ego.speed, 0.0) * self.cfg.expanded_horizon, cap=PACIFICA.width / 2.0)
