@@ -203,3 +203,41 @@ def test_kerbside_car_blocks_when_not_nudgeable_or_too_far_in():
         e = log.ego
         assert e[-1, StateIdx.VX] < 0.1 and e[-1, 0] + 4.049 < st.x - st.length / 2
         assert np.abs(e[:, StateIdx.Y]).max() < 0.05, "no nudge"
+
+
+def test_a_scripted_cut_in_waits_for_its_gap_and_then_changes_in_front_of_the_ego():
+    from sah_cli.scenario.actors import CutIn
+
+    m = road(2)
+    # the ego in lane 2 (right); the cutter in lane 1 beside it, 2 m/s faster, cuts in from t = 1 s
+    # once it is 4 m clear of the ego's bumper, and then slows to 0.4 x the limit
+    cut = CutIn(time=1.0, lane=2, min_gap=4.0, duration=2.5, speed_factor=0.4, deadline=8.0)
+    cars = [ego(route=[100], lane=2, s=5.0, speed=8.0, params=DriverParams(speed_factor=8.0 / 12.0)),
+            VehicleSpec(route=[100], lane=1, s=11.0, speed=10.0, params=DriverParams(speed_factor=10.0 / 12.0),
+                        lane_changes=False, cut_in=cut)]
+    log = simulate(m, cars, [], [], 150, np.zeros((150, 0), np.uint8), np.random.default_rng(0))
+    e, c = log.ego, log.vehicles[0]
+    assert log.vehicle_lanes[0] == (1, 2), "it ends in the ego's lane"
+    assert abs(c[-1, 1] + 3.5) < 0.1 and abs(c[5, 1]) < 0.05
+    # it starts moving over only once its rear bumper is 4 m ahead of the ego's front bumper
+    start = int(np.argmax(c[:, 1] < -0.05))
+    rear = c[start, 0] - 0.5 * 4.8
+    assert start >= 10 and rear - (e[start, 0] + 4.049) >= 3.5
+    # then it slows (0.4 x 12 m/s) and the ego, braking behind it, never touches it
+    assert abs(np.hypot(c[-1, 3], c[-1, 4]) - 4.8) < 0.3 and e[-1, StateIdx.VX] < 5.5
+    e_box = box_corners(e[:, 0] + 1.461 * np.cos(e[:, 2]), e[:, 1] + 1.461 * np.sin(e[:, 2]), e[:, 2], 5.176, 2.297)
+    c_box = box_corners(c[:, 0], c[:, 1], c[:, 2], 4.8, 2.0)
+    assert not boxes_overlap(e_box, c_box).any()
+
+
+def test_a_cut_in_past_its_deadline_does_not_happen():
+    from sah_cli.scenario.actors import CutIn
+
+    m = road(2)
+    # the cutter is never 30 m clear of the ego before the deadline: it stays in its lane
+    cut = CutIn(time=1.0, lane=2, min_gap=30.0, duration=2.5, deadline=4.0)
+    cars = [ego(route=[100], lane=2, s=5.0, speed=8.0),
+            VehicleSpec(route=[100], lane=1, s=11.0, speed=9.0, params=DriverParams(speed_factor=9.0 / 12.0),
+                        lane_changes=False, cut_in=cut)]
+    log = simulate(m, cars, [], [], 150, np.zeros((150, 0), np.uint8), np.random.default_rng(0))
+    assert log.vehicle_lanes[0] == (1,) and np.abs(log.vehicles[0][:, 1]).max() < 0.05

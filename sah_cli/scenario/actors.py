@@ -74,6 +74,23 @@ class VehicleSpec:
     lane_changes: bool = True
     target_lanes: tuple[int, ...] = ()  # ego: lanes it must end up in (mandatory change)
     stop_at_end: bool = False  # stop at the end of the route instead of leaving
+    # a scripted cut-in (regular scenarios' hard tail): from ``cut_in.time`` on, the vehicle
+    # changes into ``cut_in.lane`` as soon as the gap to the car behind there allows, whatever
+    # MOBIL says, and then slows to ``cut_in.speed_factor`` x the limit
+    cut_in: CutIn | None = None
+
+
+@dataclass(frozen=True)
+class CutIn:
+    """A scripted lane change in front of another vehicle (see :attr:`VehicleSpec.cut_in`)."""
+
+    time: float  # [s from the log start] the earliest start of the change
+    lane: int  # the lane it changes into (a neighbour of its start lane)
+    min_gap: float  # [m] the gap to the follower there (bumper to bumper) it accepts
+    duration: float  # [s] of the lateral move
+    speed_factor: float | None = None  # its desired speed / limit after the change (None: unchanged)
+    slow_rate: float = 2.0  # [m/s^2] how fast its desired speed falls to the new one
+    deadline: float = 1e9  # [s from the log start] no change after this
 
 
 @dataclass
@@ -164,6 +181,9 @@ class Vehicle:
     steer: float = 0.0
     committed: set = field(default_factory=set)
     lanes_used: list = field(default_factory=list)
+    cut_in_done: bool = False
+    slow_down: tuple[float, float, float] | None = None  # (start time, start speed, rate [m/s^2]) of a
+    # gentle slow-down to a lower desired speed (the desired speed falls at ``rate``, not at once)
 
     @property
     def front(self) -> float:

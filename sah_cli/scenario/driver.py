@@ -185,14 +185,20 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
             for i, veh in enumerate(self.vehs):
                 # the ego reconsiders every 0.5 s, traffic every 1 s (staggered)
                 period = 5 if veh.spec.is_ego else 10
-                if veh.valid and (step + i) % period == 0 and not (veh.spec.is_ego and self.bypass_plan):
+                if veh.valid and veh.spec.cut_in is not None and not veh.cut_in_done:
+                    self._cut_in(i, veh, occ, t)
+                elif veh.valid and (step + i) % period == 0 and not (veh.spec.is_ego and self.bypass_plan):
                     self._mobil(i, veh, occ, t, step)
             acc = np.zeros(n)
             for i, veh in enumerate(self.vehs):
                 if not veh.valid:
                     continue
                 gap, v_lead = self._lead(i, veh, occ, t, step)
-                a = float(idm_accel(np.array(veh.v), np.array(self._v0(veh)), np.array(gap), np.array(v_lead),
+                v0 = self._v0(veh)
+                if veh.slow_down is not None:  # a cut-in car slowing down gently after its change
+                    t0, v_start, rate = veh.slow_down
+                    v0 = max(v0, v_start - rate * (t - t0))
+                a = float(idm_accel(np.array(veh.v), np.array(v0), np.array(gap), np.array(v_lead),
                                     self._idm_params(veh)))
                 # the ego brakes like a careful driver (its log is scored for comfort); traffic can
                 # brake harder

@@ -9,6 +9,7 @@ its state.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -112,6 +113,38 @@ class LaneChanges:
             veh.committed = set()
             veh.lanes_used.append(first_lane)
             self._env[i] = self._envelope(veh)
+
+    def _cut_in(self, i: int, veh: Vehicle, occ: list[tuple], t: float) -> None:
+        """The scripted cut-in of :attr:`VehicleSpec.cut_in`: change into its lane once the time has
+        come and the follower there is ``min_gap`` behind (checked every step until ``deadline``)."""
+        cut = veh.spec.cut_in
+        if t < cut.time - 1e-9:
+            return
+        lane_id = veh.path.lane_at(veh.s)
+        if t > cut.deadline or self.map.lanes[lane_id].is_connector or cut.lane not in (
+                self.map.lanes[lane_id].left, self.map.lanes[lane_id].right):
+            veh.cut_in_done = True  # too late, or no longer beside the lane: it stays where it is
+            return
+        new_path = self._route_path(veh.spec, cut.lane)
+        if new_path is None:
+            veh.cut_in_done = True
+            return
+        s_new, lat = project_points(new_path.xy, new_path.s, np.array([[veh.x, veh.y]]))
+        s_new = float(s_new[0])
+        follower = self._follower(i, new_path, s_new, occ)
+        if follower is not None and follower[0] < cut.min_gap:
+            return
+        veh.cut_in_done = True
+        veh.old_path, veh.old_ds = veh.path, veh.s - s_new
+        veh.path, veh.s = new_path, s_new
+        veh.lc_t0, veh.lc_d0, veh.lc_T, veh.last_lc = t, float(lat[0]), cut.duration, t
+        veh.committed = set()
+        veh.lanes_used.append(new_path.lanes[0])
+        if cut.speed_factor is not None:
+            veh.slow_down = (t, veh.v, cut.slow_rate)
+            veh.spec = dataclasses.replace(veh.spec, params=dataclasses.replace(veh.spec.params,
+                                                                                speed_factor=cut.speed_factor))
+        self._env[i] = self._envelope(veh)
 
     def _route_path(self, spec: VehicleSpec, lane: int) -> LanePath | None:
         """The path from ``lane`` along ``spec.route`` (cached; None when the lane is off the route)."""

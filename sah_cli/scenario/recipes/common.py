@@ -251,6 +251,18 @@ def kerbside_obstacle(plan: Plan, rng: np.random.Generator, chance: float = KERB
     return []
 
 
+def side_offset(road_map: RoadMap, lane: int, corners_list, toward_left: bool, clearance: float = 0.7) -> float:
+    """The signed lateral offset [m] from ``lane``'s centreline (positive = left) that keeps the ego
+    box ``clearance`` metres off every box in ``corners_list`` (``[4, 2]`` each) when passing on the
+    left (``toward_left``) or the right."""
+    ln = road_map.lanes[lane]
+    lat_all = np.concatenate([project_points(ln.centerline, ln.s, c)[1] for c in corners_list])
+    half = PACIFICA["width"] / 2
+    if toward_left:
+        return float(max(lat_all.max() + half + clearance, 0.0))
+    return float(min(lat_all.min() - half - clearance, 0.0))
+
+
 def route_from(road_map: RoadMap, lane: int, length: float, rng: np.random.Generator,
                via: int | None = None) -> list[int]:
     """A roadblock route from ``lane`` (through connector ``via`` first, when given)."""

@@ -21,6 +21,7 @@ from sah_cli.scenario.recipes.common import (
     ego_spec,
     lane_point,
     route_from,
+    side_offset,
     spawn_traffic,
     town_map,
     vehicle_size,
@@ -76,16 +77,6 @@ def _ego_and_obstacle_positions(rng, m, lane: int, obstacle_span: float) -> tupl
     return s_ego, speed, s_ego + s_first
 
 
-def _side_offset(m, lane: int, corners_list, toward_left: bool, clearance: float = 0.7) -> float:
-    """Lateral offset that keeps the ego box ``clearance`` metres off every obstacle (signed)."""
-    ln = m.lanes[lane]
-    lat_all = np.concatenate([project_points(ln.centerline, ln.s, c)[1] for c in corners_list])
-    half = 2.297 / 2
-    if toward_left:
-        return float(max(lat_all.max() + half + clearance, 0.0))
-    return float(min(lat_all.min() - half - clearance, 0.0))
-
-
 def _plan_base(m, town, lane, s_ego, speed, rng, route=None) -> Plan:
     route = route or route_from(m, lane, ROUTE_LEN, rng)
     ego = ego_spec(m, lane, s_ego, speed, route, rng)
@@ -125,7 +116,7 @@ def construction_zone(rng, town):
                                            speed=0.07, start_time=0.0))
     corners = [box_corners(st.x, st.y, st.yaw, st.length, st.width) for st in plan.statics]
     corners.append(box_corners(wx, wy, 0.0, 2.0, 2.0))  # the worker's walking area
-    off = _side_offset(m, lane, corners, _offside_is_left(m))
+    off = side_offset(m, lane, corners, _offside_is_left(m))
     plan.bypass = BypassSpec(obstacles=tuple(range(len(plan.statics))), offset=off, side_lanes=(side_lane,),
                              pedestrians=(0,))
     plan.obstacle_points = np.array(cones)
@@ -167,7 +158,7 @@ def accident_zone(rng, town):
         pts.append((x, y))
         s += half_len + float(rng.uniform(3.2, 5.6)) - 2.0
     corners = [box_corners(st.x, st.y, st.yaw, st.length, st.width) for st in plan.statics]
-    off = _side_offset(m, lane, corners, _offside_is_left(m))
+    off = side_offset(m, lane, corners, _offside_is_left(m))
     if abs(off) > m.lanes[lane].width + 0.6:
         raise RecipeRejected("crashed cars spread too wide to pass in one lane")
     plan.bypass = BypassSpec(obstacles=tuple(range(n)), offset=off, side_lanes=(side_lane,))
@@ -247,7 +238,7 @@ def nudge(rng, town):
     plan.statics.append(StaticSpec(x, y, h + float(rng.uniform(-0.05, 0.05)), length, width, height,
                                    AgentType.VEHICLE))
     corners = [box_corners(x, y, h, length, width)]
-    off = _side_offset(m, lane, corners, _offside_is_left(m), clearance=0.7)
+    off = side_offset(m, lane, corners, _offside_is_left(m), clearance=0.7)
     plan.bypass = BypassSpec(obstacles=(0,), offset=off, side_lanes=(side_lane,))
     plan.obstacle_points = np.array([[x, y]])
     plan.meta = {"intrusion_m": round(intrusion, 2)}
@@ -262,7 +253,7 @@ def overtake(rng, town):
     x, y, h = lane_point(m, lane, s0 + length / 2, float(rng.uniform(-0.4, 0.4)))
     plan.statics.append(StaticSpec(x, y, h, length, width, height, AgentType.VEHICLE))
     corners = [box_corners(x, y, h, length, width)]
-    off = _side_offset(m, lane, corners, _offside_is_left(m))
+    off = side_offset(m, lane, corners, _offside_is_left(m))
     plan.bypass = BypassSpec(obstacles=(0,), offset=off, side_lanes=(onc,))
     plan.obstacle_points = np.array([[x, y]])
     density = str(rng.choice(["none", "medium", "high"]))

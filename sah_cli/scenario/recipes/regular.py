@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from sah_cli.scenario.actors import PedestrianSpec, StaticSpec, VehicleSpec, sample_driver
+from sah_cli.scenario.recipes.hard_tail import hard_tail
 from sah_cli.scenario.recipes.common import (
     Plan,
     RecipeRejected,
@@ -39,11 +40,14 @@ def _pick(rng: np.random.Generator, items: list):
 
 
 def _with_traffic(plan: Plan, rng: np.random.Generator, gap=(18.0, 60.0), extra_boxes=(), radius=110.0,
-                  **kw) -> Plan:
+                  blocking: bool = True, **kw) -> Plan:
     ego = plan.vehicles[0]
     x, y, h = lane_point(plan.map, ego.lane, ego.s)
-    # a kerbside obstacle only where no scripted lead or queue drives ahead of the ego
-    keep_clear = kerbside_obstacle(plan, rng) if len(plan.vehicles) == 1 else []
+    # a kerbside obstacle only where no scripted lead or queue drives ahead of the ego; then
+    # the hard tail (a lane-blocking vehicle in the same place, a cut-in, a pedestrian stepping out)
+    no_lead = len(plan.vehicles) == 1
+    keep_clear = kerbside_obstacle(plan, rng) if no_lead else []
+    keep_clear += hard_tail(plan, rng, allow_blocking=blocking and no_lead and not keep_clear)
     boxes = [ego_box(x, y, h, grow=2.0), *extra_boxes, *keep_clear]
     for v in plan.vehicles[1:]:
         vx, vy, vh = lane_point(plan.map, v.lane, v.s)
@@ -314,7 +318,8 @@ def changing_lane(rng, town):
     jn = m.lanes[conn].intersection
     plan.light_programs = green_at(m.light_programs, jn, m.lanes[conn].light_group, float(rng.uniform(4.0, 9.0)))
     plan.meta = {"junction": jn}
-    return _with_traffic(plan, rng, gap=(30.0, 70.0))
+    # (no lane-blocking vehicle: the expert's pass of it would replace the tagged lane change)
+    return _with_traffic(plan, rng, gap=(30.0, 70.0), blocking=False)
 
 
 def following_lane_with_lead(rng, town):

@@ -1,0 +1,312 @@
+"""The hard tail of the regular scenarios: situations of real recorded traffic that a rule-based
+planner following its lane's centreline handles badly, although a careful human solves them.
+
+The 14 regular recipes call :func:`hard_tail` once the tagged situation is laid out and before
+background traffic is spawned. Each situation is drawn with its own chance and only where the
+place fits (the caller's scene is left as it is otherwise):
+
+- **blocking vehicle** (no scripted lead only): a double-parked car, a van, a bin lorry or a bus at
+  a stop standing across the centreline of the ego's lane 25-65 m ahead of the ego's bumper at the
+  scenario start (at least a gentle stop's distance), on a road with a free
+  same-direction lane on the offside. The expert pulls out into that lane when the gap there is
+  clear and comes back (its bypass); a planner that cannot change lanes waits behind it.
+- **cut-in**: a car in a neighbour lane, a little faster than the ego, changes into the ego's lane
+  2-6 m in front of its bumper 0.5-3 s into the scenario (a logged agent: it does not react in
+  non-reactive runs), and in most cases then slows down (1-2 m/s^2) to turn off or look for parking.
+- **stepping-out pedestrian**: a pedestrian walks out from the kerb between parked cars, away
+  from crosswalks, across the road at walking speed, reaching the ego's lane when the expert ego
+  is 25-40 m away, and never nearer than a firm stop (a logged pedestrian with its real velocity,
+  timed on the expert's approach).
+
+The chances and ranges are calibrated so that the pool's worst fifth holds these situations
+(docs/fidelity.md, "The hard tail"); every scenario is still checked to be solved by the expert.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import shapely
+
+from sah_cli.geometry import Array, box_corners, project_points
+from sah_cli.scenario.actors import BypassSpec, CutIn, PedestrianSpec, StaticSpec, VehicleSpec, sample_driver
+from sah_cli.scenario.paths import build_path, follow_route
+from sah_cli.scenario.recipes.common import Plan, lane_point, side_offset, vehicle_size
+from sah_cli.types import AgentType
+
+#: chance of a lane-blocking stopped vehicle where no scripted lead drives ahead of the ego
+BLOCKING_CHANCE = 0.4
+#: [m] the gap from the ego's front bumper at the scenario start to the vehicle, along its route;
+#: the lower end grows to a gentle stop's distance (v^2 / 4 + v) for fast egos
+BLOCKING_GAP = (25.0, 65.0)
+BLOCKING_SHIFT = (0.0, 0.5)  # [m] its centre's shift from the lane centreline towards the kerb
+#: (kind, chance, length, width, height ranges) of the blocking vehicle
+BLOCKING_KINDS = (
+    ("car", 0.4, (4.3, 5.3), (1.8, 2.1), (1.4, 1.9)),
+    ("van", 0.3, (5.5, 7.0), (2.1, 2.3), (2.2, 2.8)),
+    ("lorry", 0.15, (8.0, 9.5), (2.4, 2.55), (3.0, 3.5)),
+    ("bus", 0.15, (11.0, 12.5), (2.45, 2.55), (3.0, 3.3)),
+)
+
+#: chance of a cut-in close ahead of the ego (any regular scenario whose ego lane has a neighbour)
+CUT_IN_CHANCE = 0.3
+CUT_IN_START = (0.5, 3.0)  # [s] after the scenario start (the log's 2 s of history come first)
+CUT_IN_GAP = (2.0, 6.0)  # [m] bumper to bumper in front of the ego that the cutter accepts
+CUT_IN_FASTER = (1.0, 3.0)  # [m/s] the cutter's speed above the ego's
+CUT_IN_DURATION = (2.0, 3.0)  # [s] of its lateral move
+CUT_IN_SLOWS = 0.6  # chance that it then slows ...
+CUT_IN_SLOW_FACTOR = (0.3, 0.55)  # ... to this fraction of the limit,
+CUT_IN_SLOW_RATE = (1.0, 2.0)  # [m/s^2] its desired speed falling at this rate (a gentle slow-down)
+
+#: chance of a pedestrian stepping out mid-block (any regular scenario with a moving ego)
+STEP_OUT_CHANCE = 0.25
+STEP_OUT_START = (0.5, 5.0)  # [s] after the scenario start when it steps out
+STEP_OUT_SEEN = (25.0, 40.0)  # [m] the expert ego's bumper to the crossing when it enters the ego's lane
+STEP_OUT_SPEED = (1.1, 1.6)  # [m/s]
+
+HISTORY_S = 2.0  # the log's history before the scenario starts
+
+
+def hard_tail(plan: Plan, rng: np.random.Generator, allow_blocking: bool) -> list[Array]:
+    """Maybe add each hard-tail situation to ``plan`` (in place); see the module docstring.
+
+    Args:
+        allow_blocking: whether a blocking vehicle may be placed (no scripted lead, no kerbside
+            obstacle already there).
+
+    Returns:
+        box corners ``[4, 2]`` that background traffic must keep clear of.
+    """
+    keep: list[Array] = []
+    if allow_blocking and rng.random() < BLOCKING_CHANCE:
+        keep += blocking_vehicle(plan, rng)
+    if rng.random() < CUT_IN_CHANCE:
+        keep += cut_in(plan, rng)
+    if rng.random() < STEP_OUT_CHANCE:
+        keep += stepping_out_pedestrian(plan, rng)
+    return keep
+
+
+def _ego_path(plan: Plan):
+    ego = plan.vehicles[0]
+    lanes, kind = follow_route(plan.map, ego.lane, ego.route, 0.0)
+    path = build_path(plan.map, lanes, kind)
+    return path, path.lane_start[ego.lane] + ego.s
+
+
+def _off_crosswalks(plan: Plan, body: shapely.Polygon, margin: float) -> bool:
+    return not any(cw.distance(body) <= margin for cw in plan.map.crosswalks)
+
+
+def _straight(lane, s0: float, s1: float, tol: float = 0.08) -> bool:
+    hh = np.unwrap(lane.headings[(lane.s >= s0) & (lane.s <= s1)])
+    return not len(hh) or hh.max() - hh.min() <= tol
+
+
+def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
+    """A stopped vehicle across the centreline of the ego's lane ahead, passed by the expert
+    through the free same-direction lane on the offside (``plan.bypass``). Nothing is placed
+    when none of three drawn points fits.
+
+    Returns:
+        box corners every 5 m along the ego's path from the scenario start to the vehicle (no background
+        car starts in between); empty when nothing was placed.
+    """
+    m = plan.map
+    if plan.bypass is not None:
+        return []
+    kind, _, len_r, wid_r, hgt_r = BLOCKING_KINDS[int(rng.choice(len(BLOCKING_KINDS),
+                                                                 p=[k[1] for k in BLOCKING_KINDS]))]
+    length, width, height = (float(rng.uniform(*r)) for r in (len_r, wid_r, hgt_r))
+    shift = float(rng.uniform(*BLOCKING_SHIFT))
+    path, start = _ego_path(plan)
+    nearside = 1.0 if m.left_hand else -1.0
+    # the gap from the ego's front bumper at the scenario start (after the log's history) to the
+    # vehicle's rear: at least a gentle stop (2 m/s^2 after 1 s) from the ego's speed
+    v = plan.vehicles[0].speed
+    start += v * HISTORY_S + plan.vehicles[0].length * (1.0 - 0.218) + length / 2
+    lo = max(BLOCKING_GAP[0], v * v / 4.0 + v)
+    for ahead in rng.uniform(lo, lo + BLOCKING_GAP[1] - BLOCKING_GAP[0], size=3):
+        target = start + float(ahead)
+        if target + length / 2 > path.length:
+            continue
+        lane_id = path.lanes[int(path.lane_pos[np.searchsorted(path.s, target)])]
+        ln = m.lanes[lane_id]
+        offside = ln.right if m.left_hand else ln.left
+        s_in = target - path.lane_start[lane_id]
+        if ln.is_connector or offside is None:
+            continue
+        # room to pull out before it and to come back after it inside the lane
+        if s_in - length / 2 < 20.0 or s_in + length / 2 > ln.length - 45.0:
+            continue
+        if not _straight(ln, s_in - length, s_in + length) or not _straight(m.lanes[offside], 0.0, 1e9, 0.5):
+            continue
+        x, y, h = lane_point(m, lane_id, s_in, nearside * shift)
+        corners = box_corners(x, y, h, length, width)
+        if not _off_crosswalks(plan, shapely.Polygon(corners), 6.0):
+            continue
+        plan.statics.append(StaticSpec(x, y, h, length, width, height, AgentType.VEHICLE))
+        off = side_offset(m, lane_id, [corners], toward_left=not m.left_hand)
+        plan.bypass = BypassSpec(obstacles=(len(plan.statics) - 1,), offset=off, side_lanes=(offside,))
+        plan.meta["hard_tail_blocking"] = {"kind": kind, "ahead_m": round(float(ahead), 1),
+                                           "length_m": round(length, 1), "shift_m": round(shift, 2)}
+        s = np.arange(start, target, 5.0)
+        xy, hs = path.point(s), path.heading_at(s)
+        return [box_corners(float(p[0]), float(p[1]), float(a), 7.0, 2.5) for p, a in zip(xy, hs)]
+    return []
+
+
+def cut_in(plan: Plan, rng: np.random.Generator) -> list[Array]:
+    """A car beside the ego, a little faster, that changes into the ego's lane close in front of it
+    (a :class:`~sah_cli.scenario.actors.CutIn`). Nothing is added where the ego stands, its lane
+    has no neighbour running on for 60 m, or a scripted lead is less than 20 m ahead.
+
+    Returns:
+        box corners around the cutter and 30 m ahead of it in its lane (kept clear of traffic).
+    """
+    m = plan.map
+    ego = plan.vehicles[0]
+    ln = m.lanes[ego.lane]
+    side = int(rng.integers(2))
+    start_t = float(rng.uniform(*CUT_IN_START))
+    min_gap = float(rng.uniform(*CUT_IN_GAP))
+    faster = float(rng.uniform(*CUT_IN_FASTER))
+    duration = float(rng.uniform(*CUT_IN_DURATION))
+    slow = float(rng.uniform(*CUT_IN_SLOW_FACTOR)) if rng.random() < CUT_IN_SLOWS else None
+    slow_rate = float(rng.uniform(*CUT_IN_SLOW_RATE))
+    params = sample_driver(rng)
+    length, width, height = vehicle_size(rng)
+    lead_ahead = [v.s - ego.s for v in plan.vehicles[1:] if v.lane == ego.lane and v.s > ego.s]
+    nbs = [nb for nb in ((ln.left, ln.right) if side == 0 else (ln.right, ln.left)) if nb is not None]
+    if ego.speed < 3.0 or ln.is_connector or not nbs or min(lead_ahead, default=1e9) < 20.0:
+        return []
+    nb = nbs[0]
+    nbl = m.lanes[nb]
+    x, y, h = lane_point(m, ego.lane, ego.s)
+    s_nb = float(project_points(nbl.centerline, nbl.s, np.array([[x, y]]))[0][0])
+    # the cutter's rear bumper starts level with the ego's front bumper, up to 4 m ahead
+    ego_front = ego.length * (1.0 - 0.218)
+    s_c = s_nb + ego_front + float(rng.uniform(0.0, 4.0)) + 0.218 * length
+    if ln.length - ego.s < 70.0 or nbl.length - s_c < 60.0 or s_c < 0.0:
+        return []
+    try:
+        follow_route(m, nb, ego.route, 0.0)
+        follow_route(m, ego.lane, ego.route, 0.0)
+    except ValueError:
+        return []
+    limit = nbl.speed_limit if np.isfinite(nbl.speed_limit) else 13.0
+    speed = ego.speed + faster
+    params = dataclasses.replace(params, speed_factor=float(speed / limit), speed_lane_changes=False)
+    plan.vehicles.append(VehicleSpec(
+        route=list(ego.route), lane=nb, s=s_c, speed=speed, params=params, length=length, width=width,
+        height=height, lane_changes=False,
+        cut_in=CutIn(time=HISTORY_S + start_t, lane=ego.lane, min_gap=min_gap, duration=duration,
+                     speed_factor=slow, slow_rate=slow_rate, deadline=HISTORY_S + start_t + 4.0)))
+    plan.meta["hard_tail_cut_in"] = {"at_s": round(start_t, 1), "gap_m": round(min_gap, 1),
+                                     "slows_to": None if slow is None else round(slow, 2)}
+    keep = []
+    for s in np.arange(s_c - 8.0, s_c + 30.0, 5.0):
+        cx, cy, ch = lane_point(m, nb, float(s))
+        keep.append(box_corners(cx, cy, ch, 7.0, 2.5))
+    return keep
+
+
+def _carriageway(m, lane_id: int) -> tuple[float, float]:
+    """Lateral distances [m] from ``lane_id``'s centreline to the nearside kerb and to the far
+    kerb across the road (its own direction's offside lanes, then the oncoming road)."""
+    ln = m.lanes[lane_id]
+    near = ln.width / 2
+    cur = ln
+    while (nxt := (cur.left if m.left_hand else cur.right)) is not None:
+        cur = m.lanes[nxt]
+        near += cur.width
+    far = ln.width / 2
+    cur = ln
+    while (nxt := (cur.right if m.left_hand else cur.left)) is not None:
+        cur = m.lanes[nxt]
+        far += cur.width
+    if cur.oncoming is not None:
+        onc = m.lanes[cur.oncoming]
+        far += onc.width
+        # the oncoming road's nearside lanes lie further away from us
+        while (nxt := (onc.left if m.left_hand else onc.right)) is not None:
+            onc = m.lanes[nxt]
+            far += onc.width
+    return near, far
+
+
+def stepping_out_pedestrian(plan: Plan, rng: np.random.Generator) -> list[Array]:
+    """A pedestrian who steps out from the nearside kerb, between two parked cars, 0.5-5 s into the
+    scenario and walks across the road ahead of the ego, entering the ego's lane when the expert
+    (on its free approach) is 25-40 m away, and never nearer than a firm stop at its desired speed
+    (3 m/s^2 after 1 s). Nothing is added for a standing ego, on another roadblock than the ego's
+    start, near junctions or crosswalks, or where the parked cars would not fit off the road.
+
+    Returns:
+        box corners of the parked cars and the walk (kept clear of traffic spawns).
+    """
+    m = plan.map
+    ego = plan.vehicles[0]
+    t_step = HISTORY_S + float(rng.uniform(*STEP_OUT_START))
+    seen = float(rng.uniform(*STEP_OUT_SEEN))
+    speed = float(rng.uniform(*STEP_OUT_SPEED))
+    cars = [vehicle_size(rng) for _ in range(2)]
+    if ego.speed < 3.0:
+        return []
+    ln = m.lanes[ego.lane]
+    near, far = _carriageway(m, ego.lane)
+    limit = ln.speed_limit if np.isfinite(ln.speed_limit) else 13.0
+    v_des = ego.params.speed_factor * limit
+    seen = max(seen, v_des * v_des / 6.0 + v_des)
+    t_enter = t_step + (near - ln.width / 2 + 1.2) / speed
+    ahead = distance_in(t_enter, ego.speed, v_des, ego.params.a_max) + ego.length * (1.0 - 0.218) + seen
+    path, start = _ego_path(plan)
+    target = start + ahead
+    if target > path.length - 5.0:
+        return []
+    lane_id = path.lanes[int(path.lane_pos[np.searchsorted(path.s, target)])]
+    ln = m.lanes[lane_id]
+    s_in = target - path.lane_start[lane_id]
+    if (ln.roadblock != m.lanes[ego.lane].roadblock or s_in < 15.0 or s_in > ln.length - 15.0
+            or not _straight(ln, s_in - 10, s_in + 10)):
+        return []
+    side = 1.0 if m.left_hand else -1.0  # the nearside, as a lateral sign
+    x0, y0, h = lane_point(m, lane_id, s_in, side * (near + 1.2))
+    x1, y1, _ = lane_point(m, lane_id, s_in, -side * (far + 1.5))
+    walk = shapely.LineString([(x0, y0), (x1, y1)])
+    if not _off_crosswalks(plan, walk, 8.0):
+        return []
+    # the parked cars it steps out between, off the road along the kerb
+    statics = []
+    for k, (length, width, height) in enumerate(cars):
+        ds = (length / 2 + 0.6) * (1 if k else -1)
+        cx, cy, ch = lane_point(m, lane_id, s_in + ds, side * (near + width / 2 + 0.5))
+        body = box_corners(cx, cy, ch, length, width)
+        if not _clear_of_lanes(m, body):
+            return []
+        statics.append(StaticSpec(cx, cy, ch, length, width, height, AgentType.VEHICLE))
+    plan.statics += statics
+    plan.pedestrians.append(PedestrianSpec(start=np.array([x0, y0]), end=np.array([x1, y1]), speed=speed,
+                                           start_time=t_step))
+    plan.meta["hard_tail_step_out"] = {"at_s": round(t_step - HISTORY_S, 1), "seen_m": round(seen, 1),
+                                       "speed_mps": round(speed, 2)}
+    keep = [box_corners(st.x, st.y, st.yaw, st.length + 2, st.width + 1) for st in statics]
+    mid = 0.5 * np.array([x0 + x1, y0 + y1])
+    keep.append(box_corners(float(mid[0]), float(mid[1]), h + np.pi / 2, float(walk.length), 6.0))
+    return keep
+
+
+def distance_in(t: float, v: float, v_max: float, a: float) -> float:
+    """Metres driven in ``t`` seconds from speed ``v``, accelerating at ``a`` up to ``v_max`` (or
+    keeping ``v`` when it is above ``v_max``)."""
+    v_max = max(v_max, v)
+    t_acc = min((v_max - v) / a, t) if a > 0 else 0.0
+    return float(v * t_acc + 0.5 * a * t_acc**2 + v_max * (t - t_acc))
+
+
+def _clear_of_lanes(m, body: Array) -> bool:
+    """Whether a box ``[4, 2]`` stays off every lane polygon (parked beside the road)."""
+    poly = shapely.Polygon(body)
+    return not any(m.lanes[lid].polygon.intersects(poly) for lid in m.lanes_in_box(*poly.bounds))
+
