@@ -110,8 +110,10 @@ def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
     when none of three drawn points fits.
 
     Returns:
-        box corners every 5 m along the ego's path from the scenario start to the vehicle (no background
-        car starts in between); empty when nothing was placed.
+        box corners every 5 m along the ego's path, from half the vehicle's length past where the
+        ego's bumper is at the scenario start up to the vehicle (no background car starts in
+        that stretch; one may start in the 2 s of road the ego covers during the log's history);
+        empty when nothing was placed.
     """
     m = plan.map
     if plan.bypass is not None:
