@@ -30,9 +30,18 @@ import numpy as np
 import shapely
 
 from sah_cli.geometry import Array, box_corners, project_points
-from sah_cli.scenario.actors import BypassSpec, CutIn, PedestrianSpec, StaticSpec, VehicleSpec, sample_driver
+from sah_cli.scenario.actors import (
+    REAR_FRAC,
+    BypassSpec,
+    CutIn,
+    PedestrianSpec,
+    StaticSpec,
+    VehicleSpec,
+    sample_driver,
+)
 from sah_cli.scenario.paths import build_path, follow_route
 from sah_cli.scenario.recipes.common import Plan, lane_point, side_offset, vehicle_size
+from sah_cli.scenario.scenario import DT, HISTORY_STEPS
 from sah_cli.types import AgentType
 
 #: chance of a lane-blocking stopped vehicle where no scripted lead drives ahead of the ego
@@ -65,7 +74,7 @@ STEP_OUT_START = (0.5, 5.0)  # [s] after the scenario start when it steps out
 STEP_OUT_SEEN = (25.0, 40.0)  # [m] the expert ego's bumper to the crossing when it enters the ego's lane
 STEP_OUT_SPEED = (1.1, 1.6)  # [m/s]
 
-HISTORY_S = 2.0  # the log's history before the scenario starts
+HISTORY_S = HISTORY_STEPS * DT  # [s] the log's history before the scenario starts
 
 
 def hard_tail(plan: Plan, rng: np.random.Generator, allow_blocking: bool) -> list[Array]:
@@ -127,7 +136,7 @@ def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
     # the gap from the ego's front bumper at the scenario start (after the log's history) to the
     # vehicle's rear: at least a gentle stop (2 m/s^2 after 1 s) from the ego's speed
     v = plan.vehicles[0].speed
-    start += v * HISTORY_S + plan.vehicles[0].length * (1.0 - 0.218) + length / 2
+    start += v * HISTORY_S + plan.vehicles[0].length * (1.0 - REAR_FRAC) + length / 2
     lo = max(BLOCKING_GAP[0], v * v / 4.0 + v)
     for ahead in rng.uniform(lo, lo + BLOCKING_GAP[1] - BLOCKING_GAP[0], size=3):
         target = start + float(ahead)
@@ -188,8 +197,8 @@ def cut_in(plan: Plan, rng: np.random.Generator) -> list[Array]:
     x, y, h = lane_point(m, ego.lane, ego.s)
     s_nb = float(project_points(nbl.centerline, nbl.s, np.array([[x, y]]))[0][0])
     # the cutter's rear bumper starts level with the ego's front bumper, up to 4 m ahead
-    ego_front = ego.length * (1.0 - 0.218)
-    s_c = s_nb + ego_front + float(rng.uniform(0.0, 4.0)) + 0.218 * length
+    ego_front = ego.length * (1.0 - REAR_FRAC)
+    s_c = s_nb + ego_front + float(rng.uniform(0.0, 4.0)) + REAR_FRAC * length
     if ln.length - ego.s < 70.0 or nbl.length - s_c < 60.0 or s_c < 0.0:
         return []
     try:
@@ -262,7 +271,7 @@ def stepping_out_pedestrian(plan: Plan, rng: np.random.Generator) -> list[Array]
     v_des = ego.params.speed_factor * limit
     seen = max(seen, v_des * v_des / 6.0 + v_des)
     t_enter = t_step + (near - ln.width / 2 + 1.2) / speed
-    ahead = distance_in(t_enter, ego.speed, v_des, ego.params.a_max) + ego.length * (1.0 - 0.218) + seen
+    ahead = distance_in(t_enter, ego.speed, v_des, ego.params.a_max) + ego.length * (1.0 - REAR_FRAC) + seen
     path, start = _ego_path(plan)
     target = start + ahead
     if target > path.length - 5.0:
