@@ -58,7 +58,6 @@ class LaneChanges:
             # a mandatory merge (route or goal lane) accepts the shorter, still safe, gaps that
             # drivers take in dense traffic: 0.6 x the headways, firmer braking of the new follower
             mandatory = n_new < n_cur
-            lanes = new_path.lanes
             s_new, lat = project_points(new_path.xy, new_path.s, np.array([[veh.x, veh.y]]))
             s_new = float(s_new[0])
             # incentive: own acceleration gain, politeness towards the new follower, route urgency
@@ -99,20 +98,21 @@ class LaneChanges:
             # the costly check last: nobody comes near over the whole manoeuvre
             margin = 0.5 if mandatory else 0.8
             if self._predict_clear(i, new_path, s_new, float(lat[0]), spec.params.lc_duration, margin):
-                best = (incentive, new_path, s_new, float(lat[0]), lanes[0])
+                best = (incentive, new_path, s_new, float(lat[0]))
         if best is not None:
-            _, new_path, s_new, lat, first_lane = best
-            veh.old_path = veh.path
-            veh.old_ds = veh.s - s_new
-            veh.path = new_path
-            veh.s = s_new
-            veh.lc_t0 = t
-            veh.lc_d0 = lat
-            veh.lc_T = spec.params.lc_duration
-            veh.last_lc = t
-            veh.committed = set()
-            veh.lanes_used.append(first_lane)
-            self._env[i] = self._envelope(veh)
+            _, new_path, s_new, lat = best
+            self._start_change(i, veh, new_path, s_new, lat, spec.params.lc_duration, t)
+
+    def _start_change(self, i: int, veh: Vehicle, new_path: LanePath, s_new: float, lat: float,
+                      duration: float, t: float) -> None:
+        """Move vehicle ``i`` onto ``new_path`` at arc length ``s_new``, its lateral offset ``lat``
+        from the new path decaying over ``duration`` seconds from time ``t`` (a lane change)."""
+        veh.old_path, veh.old_ds = veh.path, veh.s - s_new
+        veh.path, veh.s = new_path, s_new
+        veh.lc_t0, veh.lc_d0, veh.lc_T, veh.last_lc = t, lat, duration, t
+        veh.committed = set()
+        veh.lanes_used.append(new_path.lanes[0])
+        self._env[i] = self._envelope(veh)
 
     def _cut_in(self, i: int, veh: Vehicle, occ: list[tuple], t: float) -> None:
         """The scripted cut-in of :attr:`VehicleSpec.cut_in`: change into its lane once the time has
@@ -135,16 +135,11 @@ class LaneChanges:
         if follower is not None and follower[0] < cut.min_gap:
             return
         veh.cut_in_done = True
-        veh.old_path, veh.old_ds = veh.path, veh.s - s_new
-        veh.path, veh.s = new_path, s_new
-        veh.lc_t0, veh.lc_d0, veh.lc_T, veh.last_lc = t, float(lat[0]), cut.duration, t
-        veh.committed = set()
-        veh.lanes_used.append(new_path.lanes[0])
         if cut.speed_factor is not None:
             veh.slow_down = (t, veh.v, cut.slow_rate)
             veh.spec = dataclasses.replace(veh.spec, params=dataclasses.replace(veh.spec.params,
                                                                                 speed_factor=cut.speed_factor))
-        self._env[i] = self._envelope(veh)
+        self._start_change(i, veh, new_path, s_new, float(lat[0]), cut.duration, t)
 
     def _route_path(self, spec: VehicleSpec, lane: int) -> LanePath | None:
         """The path from ``lane`` along ``spec.route`` (cached; None when the lane is off the route)."""
