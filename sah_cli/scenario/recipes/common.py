@@ -185,6 +185,20 @@ KERB_OBSTACLE_EDGE = (0.75, 1.1)  # [m] its inner edge from the lane centreline
 KERB_OBSTACLE_TRIES = 3  # points drawn along the route until one fits
 
 
+def ego_path(plan: Plan):
+    """(the path along the lanes the ego's route gives it, the ego's arc length on it at the start)."""
+    ego = plan.vehicles[0]
+    lanes, kind = follow_route(plan.map, ego.lane, ego.route, 0.0)
+    path = build_path(plan.map, lanes, kind)
+    return path, path.lane_start[ego.lane] + ego.s
+
+
+def straight(lane, s0: float, s1: float, tol: float = 0.08) -> bool:
+    """Whether ``lane``'s heading turns by at most ``tol`` rad between arc lengths ``s0`` and ``s1``."""
+    hh = np.unwrap(lane.headings[(lane.s >= s0) & (lane.s <= s1)])
+    return not len(hh) or hh.max() - hh.min() <= tol
+
+
 def kerbside_obstacle(plan: Plan, rng: np.random.Generator, chance: float = KERB_OBSTACLE_CHANCE) -> list[Array]:
     """Maybe park a car or van sticking into the ego's kerb lane ahead (a double-parked or badly
     parked vehicle, as real logs have many of).
@@ -205,7 +219,6 @@ def kerbside_obstacle(plan: Plan, rng: np.random.Generator, chance: float = KERB
     if rng.random() >= chance:
         return []
     m = plan.map
-    ego = plan.vehicles[0]
     edge = float(rng.uniform(*KERB_OBSTACLE_EDGE))
     van = rng.random() < 0.25
     if van:
@@ -213,9 +226,7 @@ def kerbside_obstacle(plan: Plan, rng: np.random.Generator, chance: float = KERB
     else:
         length, width, height = vehicle_size(rng)
     yaw = float(rng.uniform(-0.04, 0.04))
-    lanes, kind = follow_route(m, ego.lane, ego.route, 0.0)
-    path = build_path(m, lanes, kind)
-    start = path.lane_start[ego.lane] + ego.s
+    path, start = ego_path(plan)
     nearside = 1.0 if m.left_hand else -1.0
     for ahead in rng.uniform(*KERB_OBSTACLE_AHEAD, size=KERB_OBSTACLE_TRIES):
         target = start + float(ahead)
@@ -228,8 +239,7 @@ def kerbside_obstacle(plan: Plan, rng: np.random.Generator, chance: float = KERB
             continue
         if s_in - length / 2 < 15.0 or s_in + length / 2 > ln.length - 15.0:
             continue
-        hh = np.unwrap(ln.headings[(ln.s >= s_in - length) & (ln.s <= s_in + length)])
-        if len(hh) and hh.max() - hh.min() > 0.08:
+        if not straight(ln, s_in - length, s_in + length):
             continue
         # the nearest corner (the box is turned by ``yaw``) lies ``edge`` from the centreline
         lat = edge + width / 2 * np.cos(yaw) + length / 2 * abs(np.sin(yaw))

@@ -39,8 +39,8 @@ from sah_cli.scenario.actors import (
     VehicleSpec,
     sample_driver,
 )
-from sah_cli.scenario.paths import build_path, follow_route
-from sah_cli.scenario.recipes.common import Plan, lane_point, side_offset, vehicle_size
+from sah_cli.scenario.paths import follow_route
+from sah_cli.scenario.recipes.common import Plan, ego_path, lane_point, side_offset, straight, vehicle_size
 from sah_cli.scenario.scenario import DT, HISTORY_STEPS
 from sah_cli.types import AgentType
 
@@ -97,20 +97,8 @@ def hard_tail(plan: Plan, rng: np.random.Generator, allow_blocking: bool) -> lis
     return keep
 
 
-def _ego_path(plan: Plan):
-    ego = plan.vehicles[0]
-    lanes, kind = follow_route(plan.map, ego.lane, ego.route, 0.0)
-    path = build_path(plan.map, lanes, kind)
-    return path, path.lane_start[ego.lane] + ego.s
-
-
 def _off_crosswalks(plan: Plan, body: shapely.Polygon, margin: float) -> bool:
     return not any(cw.distance(body) <= margin for cw in plan.map.crosswalks)
-
-
-def _straight(lane, s0: float, s1: float, tol: float = 0.08) -> bool:
-    hh = np.unwrap(lane.headings[(lane.s >= s0) & (lane.s <= s1)])
-    return not len(hh) or hh.max() - hh.min() <= tol
 
 
 def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
@@ -131,7 +119,7 @@ def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
                                                                  p=[k[1] for k in BLOCKING_KINDS]))]
     length, width, height = (float(rng.uniform(*r)) for r in (len_r, wid_r, hgt_r))
     shift = float(rng.uniform(*BLOCKING_SHIFT))
-    path, start = _ego_path(plan)
+    path, start = ego_path(plan)
     nearside = 1.0 if m.left_hand else -1.0
     # the gap from the ego's front bumper at the scenario start (after the log's history) to the
     # vehicle's rear: at least a gentle stop (2 m/s^2 after 1 s) from the ego's speed
@@ -151,7 +139,7 @@ def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
         # room to pull out before it and to come back after it inside the lane
         if s_in - length / 2 < 20.0 or s_in + length / 2 > ln.length - 45.0:
             continue
-        if not _straight(ln, s_in - length, s_in + length) or not _straight(m.lanes[offside], 0.0, 1e9, 0.5):
+        if not straight(ln, s_in - length, s_in + length) or not straight(m.lanes[offside], 0.0, 1e9, 0.5):
             continue
         x, y, h = lane_point(m, lane_id, s_in, nearside * shift)
         corners = box_corners(x, y, h, length, width)
@@ -272,7 +260,7 @@ def stepping_out_pedestrian(plan: Plan, rng: np.random.Generator) -> list[Array]
     seen = max(seen, v_des * v_des / 6.0 + v_des)
     t_enter = t_step + (near - ln.width / 2 + 1.2) / speed
     ahead = distance_in(t_enter, ego.speed, v_des, ego.params.a_max) + ego.length * (1.0 - REAR_FRAC) + seen
-    path, start = _ego_path(plan)
+    path, start = ego_path(plan)
     target = start + ahead
     if target > path.length - 5.0:
         return []
@@ -280,7 +268,7 @@ def stepping_out_pedestrian(plan: Plan, rng: np.random.Generator) -> list[Array]
     ln = m.lanes[lane_id]
     s_in = target - path.lane_start[lane_id]
     if (ln.roadblock != m.lanes[ego.lane].roadblock or s_in < 15.0 or s_in > ln.length - 15.0
-            or not _straight(ln, s_in - 10, s_in + 10)):
+            or not straight(ln, s_in - 10, s_in + 10)):
         return []
     side = 1.0 if m.left_hand else -1.0  # the nearside, as a lateral sign
     x0, y0, h = lane_point(m, lane_id, s_in, side * (near + 1.2))
