@@ -23,7 +23,13 @@ NUDGE_CLEARANCE = 0.4  # [m] side clearance a vehicle keeps while nudging past a
 PACIFICA = dict(length=5.176, width=2.297, height=1.777, wheelbase=3.089)
 GIVE_WAY_GAP = 4.5  # [s] a permissive offside turn waits while oncoming traffic is nearer in time
 GIVE_WAY_COMMIT = 3.0  # [m] an offside turn that starts within this of the junction goes through
+UNPOSTED_LIMIT = 13.0  # [m/s] the speed limit drivers assume on a lane without one
 
+
+
+def lane_limit(lane) -> float:
+    """``lane``'s speed limit [m/s], or :data:`UNPOSTED_LIMIT` where it has none."""
+    return float(lane.speed_limit) if np.isfinite(lane.speed_limit) else UNPOSTED_LIMIT
 
 @dataclass(frozen=True)
 class DriverParams:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from sah_cli.geometry import Array, project_points, wrap_angle
-from sah_cli.scenario.actors import Occupants, Vehicle
+from sah_cli.scenario.actors import UNPOSTED_LIMIT, Occupants, Vehicle
 
 
 def idm_accel(v: Array, v0: Array, gap: Array, v_lead: Array, p: dict) -> Array:
@@ -35,7 +35,7 @@ class Longitudinal:
 
     def _compute_envelope(self, veh: Vehicle) -> Array:
         p = veh.path
-        limit = np.where(np.isfinite(p.speed_limit), p.speed_limit, 13.0) * veh.spec.params.speed_factor
+        limit = np.where(np.isfinite(p.speed_limit), p.speed_limit, UNPOSTED_LIMIT) * veh.spec.params.speed_factor
         curve = np.sqrt(veh.spec.params.lat_acc_max / np.maximum(np.abs(p.curvature), 1e-4))
         allowed = np.minimum(limit, curve)
         b = 0.8 * veh.spec.params.b_comf

@@ -20,6 +20,7 @@ from sah_cli.scenario.actors import (
     NUDGE_CLEARANCE,
     NUDGE_MIN_EDGE,
     Vehicle,
+    lane_limit,
 )
 from sah_cli.types import Behavior, LightState, TurnKind
 
@@ -181,7 +182,7 @@ class Yielding:
                 one_side = np.sign(lat).min() == np.sign(lat).max()
                 edge = float(np.min(np.abs(lat)))
                 if st.nudge and one_side and edge >= NUDGE_MIN_EDGE:
-                    limit = lane.speed_limit if np.isfinite(lane.speed_limit) else 13.0
+                    limit = lane_limit(lane)
                     self.nudges.setdefault(lid, []).append(
                         (float(s.min()), float(s.max()), edge, float(np.sign(lat[0])), max(12.0, 2.5 * limit)))
                     continue

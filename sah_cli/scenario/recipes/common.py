@@ -20,6 +20,7 @@ from sah_cli.scenario.actors import (
     StaticSpec,
     VehicleSpec,
     WorldLog,
+    lane_limit,
     sample_driver,
 )
 from sah_cli.scenario.driver import simulate
@@ -352,7 +353,7 @@ def spawn_traffic(road_map: RoadMap, rng: np.random.Generator, centre: Array, ra
                 corners = box_corners(x + np.cos(h) * c, y + np.sin(h) * c, h, length + 4.0, width + 1.5)
                 clash = bool(boxes_overlap(corners[None], np.asarray(boxes)).any()) if boxes else False
                 if not clash:
-                    limit = lane.speed_limit if np.isfinite(lane.speed_limit) else 13.0
+                    limit = lane_limit(lane)
                     v = base_speed if base_speed is not None else speed_factor * limit * float(rng.uniform(0.85, 1.1))
                     v = min(v, np.sqrt(2.0 * 2.5 * max(lane.length - pos - 3.0, 0.0)) + 1.0)
                     if prev_pos is not None:

@@ -37,6 +37,7 @@ from sah_cli.scenario.actors import (
     PedestrianSpec,
     StaticSpec,
     VehicleSpec,
+    lane_limit,
     sample_driver,
 )
 from sah_cli.scenario.paths import follow_route
@@ -194,7 +195,7 @@ def cut_in(plan: Plan, rng: np.random.Generator) -> list[Array]:
         follow_route(m, ego.lane, ego.route, 0.0)
     except ValueError:
         return []
-    limit = nbl.speed_limit if np.isfinite(nbl.speed_limit) else 13.0
+    limit = lane_limit(nbl)
     speed = ego.speed + faster
     params = dataclasses.replace(params, speed_factor=float(speed / limit), speed_lane_changes=False)
     plan.vehicles.append(VehicleSpec(
@@ -255,7 +256,7 @@ def stepping_out_pedestrian(plan: Plan, rng: np.random.Generator) -> list[Array]
         return []
     ln = m.lanes[ego.lane]
     near, far = _carriageway(m, ego.lane)
-    limit = ln.speed_limit if np.isfinite(ln.speed_limit) else 13.0
+    limit = lane_limit(ln)
     v_des = ego.params.speed_factor * limit
     seen = max(seen, v_des * v_des / 6.0 + v_des)
     t_enter = t_step + (near - ln.width / 2 + 1.2) / speed
