@@ -2,17 +2,23 @@
 
 On the first ``per_type`` scenarios of every val14 and interplan type, in this process (torch with
 2 threads, as the 2-core budget), each scenario is simulated with PDM-Closed and with SAH-Drive.
-Reported per split: the slowest SAH-Drive call, its median call, the real-time factor (total
-planning time / simulated time), the same for PDM-Closed and the ratio SAH / PDM; and how close
-the diffusion sampling comes to the CPU's compute bound (the model's FLOPs per sample over the
-measured time, against the GFLOP/s of a large matrix product on the same threads).
+Reported per split: the slowest SAH-Drive call, its 99th percentile, its median replanning call,
+the median learning call at N = n_max (the largest batch, what the slowest call should be), the
+real-time factor (total planning time / simulated time), the same for PDM-Closed and the ratio
+SAH / PDM; how close the diffusion sampling comes to the CPU's compute bound (the model's FLOPs per
+sample over the measured time, against the GFLOP/s of a large matrix product on the same threads);
+and the sampling time and page faults with glibc's default allocator and with ``sah``'s
+(:mod:`sah_cli.runtime`), each in fresh processes.
 
 Run: ``.venv/bin/python -m bench.sah_bench`` (``make bench`` calls :func:`bench_sah`).
 """
 
 from __future__ import annotations
 
+import os
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -62,17 +68,74 @@ def matmul_gflops(threads: int = 2, n: int = 1024, reps: int = 5) -> float:
     return 2.0 * n**3 / statistics.median(times) / 1e9
 
 
+def sampling_median_ms(n: int = 256, threads: int = 2, reps: int = 9) -> tuple[float, float]:
+    """Median wall time [ms] of one learning step's sampling (N proposals, the checkpoint's 5 DDIM
+    steps) in this process, and the minor page faults per call, with the allocator as ``sah`` sets
+    it unless ``SAH_MALLOC_TUNING=0``."""
+    import resource
+
+    from sah_cli.planners.diffusion.checkpoint import load_checkpoint, propose
+    from sah_cli.runtime import tune_allocator
+
+    tune_allocator()
+    torch.set_num_threads(threads)
+    model, meta = load_checkpoint("builtin:d16_mini.pt")
+    hist = np.zeros((21, 11))
+    hist[:, 0], hist[:, 3] = np.arange(21) * 1.0, 10.0
+    gen = torch.Generator().manual_seed(0)
+    propose(model, meta, hist, n, generator=gen)
+    times = []
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(reps):
+        t = time.perf_counter()
+        propose(model, meta, hist, n, generator=gen)
+        times.append(time.perf_counter() - t)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+    return 1e3 * statistics.median(times), faults / reps
+
+
+def allocator_effect(n: int = 256, threads: tuple[int, ...] = (1, 2)) -> dict:
+    """:func:`sampling_median_ms` in fresh processes with glibc's default allocator thresholds and
+    with ``sah``'s (:mod:`sah_cli.runtime`), alternately, twice per thread count: the medians, the
+    ratio, and the page faults per call (a count, which the machine's load does not blur)."""
+    out: dict = {}
+    for th in threads:
+        code = f"from bench.sah_bench import sampling_median_ms; print(*sampling_median_ms({n}, {th}))"
+        ms: dict[str, list[float]] = {"0": [], "1": []}
+        faults: dict[str, list[float]] = {"0": [], "1": []}
+        for _ in range(2):
+            for flag in ("0", "1"):
+                env = {**os.environ, "SAH_MALLOC_TUNING": flag}
+                res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                     check=True, cwd=Path(__file__).resolve().parent.parent)
+                wall, flt = res.stdout.split()[-2:]
+                ms[flag].append(float(wall))
+                faults[flag].append(float(flt))
+        default, tuned = statistics.median(ms["0"]), statistics.median(ms["1"])
+        out.update({f"diffusion_n{n}_{th}thr_sampling_ms_default_malloc": round(default, 1),
+                    f"diffusion_n{n}_{th}thr_sampling_ms_sah_malloc": round(tuned, 1),
+                    f"malloc_tuning_speedup_{th}thr": round(default / tuned, 2),
+                    f"diffusion_n{n}_{th}thr_page_faults_per_call_default_malloc":
+                        round(statistics.median(faults["0"])),
+                    f"diffusion_n{n}_{th}thr_page_faults_per_call_sah_malloc": round(statistics.median(faults["1"]))})
+    return out
+
+
 def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) -> dict:
     from sah_cli.planners.diffusion.checkpoint import load_checkpoint, propose
+    from sah_cli.runtime import tune_allocator
     from sah_cli.scenario.splits import load_split, split_spec
 
+    tune_allocator()  # as the sah CLI does (sah_cli/runtime.py)
     torch.set_num_threads(threads)
     out: dict = {"sah_bench_scenarios_per_type": per_type, "sah_bench_threads": threads}
     pdm, sah = _planner("pdm_closed"), _planner("sah_drive")
+    n_max = int(sah["regulator"]["n_max"])
     for split, obs in (("val14", "nonreactive"), ("interplan", "interplan")):
         t_sim = {"pdm": 0.0, "sah": 0.0}
         plan_ms = {"pdm": [], "sah": []}
         learning = []
+        n_max_calls: list[float] = []  # learning calls with N = n_max (the regulator's largest batch)
         for sc in load_split(split_spec(split), cache, per_type_limit=per_type, workers=2):
             for key, cfg in (("pdm", pdm), ("sah", sah)):
                 run, info = _run(sc, cfg, obs)
@@ -80,11 +143,15 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
                 plan_ms[key].extend(info.planner_ms)
                 if key == "sah":
                     learning.append(info.mode_fraction("learning"))
+                    n_max_calls.extend(ms for ms, fr in zip(info.planner_ms, info.frames)
+                                       if fr.get("learning_step") and fr.get("n_proposals") == n_max)
         rtf = {k: sum(v) / 1e3 / t_sim[k] for k, v in plan_ms.items()}
         calls = np.array(plan_ms["sah"])
         out.update({
             f"sah_{split}_slowest_call_ms": round(float(calls.max()), 1),
             f"sah_{split}_replan_call_median_ms": round(float(np.median(calls[calls > 0.5])), 1),
+            f"sah_{split}_call_p99_ms": round(float(np.percentile(calls, 99)), 1),
+            f"sah_{split}_n{n_max}_learning_call_median_ms": round(float(np.median(n_max_calls)), 1),
             f"sah_{split}_realtime_factor": round(rtf["sah"], 3),
             f"pdm_closed_{split}_realtime_factor": round(rtf["pdm"], 3),
             f"sah_over_pdm_{split}_planning_time_ratio": round(rtf["sah"] / rtf["pdm"], 2),
@@ -108,6 +175,7 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
     peak = matmul_gflops(threads)
     out.update({"diffusion_n256_sampling_gflops": round(achieved, 1), "matmul_1024_gflops": round(peak, 1),
                 "diffusion_fraction_of_matmul_rate": round(achieved / peak, 2)})
+    out.update(allocator_effect(256, (1, threads)))
     return out
 
 

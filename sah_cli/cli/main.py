@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from sah_cli.confdir import conf_dir
+from sah_cli.runtime import tune_allocator
 from sah_cli.types import SahError
 
 #: Subcommands and the issue that builds each one (for "not implemented yet").
@@ -86,6 +87,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    tune_allocator()
     if args.command is None:
         _parser().print_help()
         return 0

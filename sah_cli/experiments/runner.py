@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sah_cli.runtime import tune_allocator
 from sah_cli.types import LONG_TAIL_TYPES, SahError
 
 ROW_DIR = "rows"
@@ -223,6 +224,7 @@ def read_row(out: Path, scenario_id: str, cfg_hash: str) -> dict | None:
 # ---------------------------------------------------------------------------- execution
 def _init_worker() -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
+    tune_allocator()  # inherited from the CLI by forked workers; a spawned or Ray worker sets it here
     try:
         import torch
 
