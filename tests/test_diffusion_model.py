@@ -10,9 +10,11 @@ import torch
 
 from sah_cli.planners.diffusion.model import DiffusionProposalModel, ModelConfig, count_parameters
 from sah_cli.planners.diffusion.sampler import (
+    MIN_PARALLEL_SLICE,
     finite_mask,
     from_actions,
     local_to_global,
+    parallel_slices,
     sample_actions,
     sample_proposals,
     to_actions,
@@ -184,6 +186,31 @@ def test_sampler_shapes_and_determinism(model16: DiffusionProposalModel) -> None
     assert torch.equal(draw(7, _history(), eta=1.0), draw(7, _history(), eta=1.0))
     assert finite_mask(a).all()
     assert model16.training  # the sampler restores the caller's mode
+
+
+def test_batch_split_over_threads_gives_the_same_numbers(model16: DiffusionProposalModel) -> None:
+    """With 2 torch threads the DDIM loop runs the batch as 2 slices in 2 threads: bit for bit the
+    numbers of one thread and one batch (uneven slices included); the caller's thread count and
+    training mode come back."""
+    cpu = torch.device("cpu")
+    sched = NoiseSchedule()
+    n = 2 * MIN_PARALLEL_SLICE + 7
+    before = torch.get_num_threads()
+    try:
+        draws = {}
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            assert parallel_slices(n, 0.0, cpu) == threads
+            gen = torch.Generator().manual_seed(3)
+            draws[threads] = sample_actions(model16, sched, _history(), n, steps=3, generator=gen)
+            assert torch.get_num_threads() == threads and model16.training
+        assert torch.equal(draws[1], draws[2])
+        torch.set_num_threads(2)
+        assert parallel_slices(n, 0.5, cpu) == 1  # eta > 0: the step noise is drawn for the whole batch
+        assert parallel_slices(MIN_PARALLEL_SLICE + 1, 0.0, cpu) == 1  # too small to split
+        assert parallel_slices(n, 0.0, torch.device("meta")) == 1  # not the CPU
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.slow  # about 40 s on 2 cores (2 minutes when they are shared); `make test-full`

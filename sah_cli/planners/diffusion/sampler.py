@@ -178,12 +178,67 @@ def finite_mask(poses: TensorOrArray) -> npt.NDArray[np.bool_]:
     return np.isfinite(p.reshape(p.shape[0], -1)).all(axis=1)
 
 
+#: Smallest batch slice worth a thread of its own in :func:`denoise_from` (below it the model's
+#: per-op overhead, not its arithmetic, sets the time).
+MIN_PARALLEL_SLICE = 32
+
+
+def parallel_slices(n: int, eta: float, device: torch.device) -> int:
+    """How many threads :func:`denoise_from` splits a batch of ``n`` samples over.
+
+    One per torch intra-op thread (``torch.get_num_threads()``), at least MIN_PARALLEL_SLICE samples
+    each; 1 (the plain loop) on a GPU, for eta > 0 (the step noise is drawn for the whole batch in
+    order) and in a single-threaded process (a simulation worker).
+    """
+    if device.type != "cpu" or eta > 0:
+        return 1
+    return max(1, min(torch.get_num_threads(), n // MIN_PARALLEL_SLICE))
+
+
+def _ddim_loop(model: DiffusionProposalModel, schedule: NoiseSchedule, hist: torch.Tensor, x: torch.Tensor,
+               timesteps: list[int], eta: float, generator: torch.Generator | None) -> torch.Tensor:
+    """The DDIM steps on one batch (model already in eval mode); no gradients in this thread."""
+    n, device = x.shape[0], x.device
+    with torch.no_grad():
+        for i, t in enumerate(timesteps):
+            t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+            eps = model(hist, x, torch.full((n,), t, dtype=torch.long, device=device))
+            x = schedule.ddim_step(x, eps, t, t_prev, eta=eta, generator=generator).prev_sample
+    return x
+
+
+def _ddim_parallel(model: DiffusionProposalModel, schedule: NoiseSchedule, hist: torch.Tensor, x: torch.Tensor,
+                   timesteps: list[int], slices: int) -> torch.Tensor:
+    """:func:`_ddim_loop` (eta = 0) on ``slices`` contiguous slices of the batch, one Python thread
+    each with one intra-op thread, concatenated in order.
+
+    Every sample is denoised independently of the others (per-sample attention, per-row matrix
+    products and norms), so this gives the same numbers as one batch (``tests/test_diffusion_model.py``
+    checks it bit for bit). It exists because torch's own parallelism, splitting each of the ~50
+    small ops per layer over 2 threads, gained only 1.25x on 2 cores and collapsed when another
+    process took a core (its threads spin-wait for each other); whole slices in parallel do not.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=slices, thread_name_prefix="sah-ddim") as pool:
+            futures = [pool.submit(_ddim_loop, model, schedule, h, xs, timesteps, 0.0, None)
+                       for h, xs in zip(hist.tensor_split(slices), x.tensor_split(slices))]
+            return torch.cat([f.result() for f in futures])
+    finally:
+        torch.set_num_threads(before)
+
+
 def denoise_from(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray, x: torch.Tensor,
                  timesteps: list[int], eta: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
     """DDIM from a noisy batch ``x`` ``[N, 16, 3]`` at ``timesteps[0]`` down the descending ``timesteps``
     to the clean sample (the last step lands on t = -1).
 
     :func:`sample_actions` is this loop from pure noise; no gradients, the model's mode is restored.
+    With several torch threads on the CPU the batch is split over them (:func:`parallel_slices`,
+    same numbers).
     """
     if not timesteps or any(b >= a for a, b in zip(timesteps, timesteps[1:])) or timesteps[0] >= schedule.T \
             or timesteps[-1] < 0:
@@ -198,14 +253,12 @@ def denoise_from(model: DiffusionProposalModel, schedule: NoiseSchedule, history
     was_training = model.training
     model.eval()
     try:
-        with torch.no_grad():
-            for i, t in enumerate(timesteps):
-                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
-                eps = model(hist, x, torch.full((n,), t, dtype=torch.long, device=device))
-                x = schedule.ddim_step(x, eps, t, t_prev, eta=eta, generator=generator).prev_sample
+        slices = parallel_slices(n, eta, device)
+        if slices > 1:
+            return _ddim_parallel(model, schedule, hist, x, timesteps, slices)
+        return _ddim_loop(model, schedule, hist, x, timesteps, eta, generator)
     finally:
         model.train(was_training)
-    return x
 
 
 def truncated_timesteps(k: int, stride: int = 1) -> list[int]:
