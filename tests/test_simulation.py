@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import os
 import subprocess
@@ -115,6 +116,24 @@ class _Broken:
 def test_planner_failures_are_errors_not_crashes(small_val14, kind, text):
     with pytest.raises(PlannerError, match=text):
         run_scenario(small_val14[0], _Broken(kind), build_observation("nonreactive"), build_controller("two_stage"))
+    assert gc.get_freeze_count() == 0  # a failed run unfreezes too
+
+
+def test_collector_is_frozen_during_the_run_only(small_val14):
+    """The objects alive when the run starts are exempt from the cyclic collector while it runs
+    (its full collections fell inside planner calls) and handed back afterwards."""
+
+    class _Peek(_Spy):
+        def compute_trajectory(self, inp):
+            self.frozen = gc.get_freeze_count()
+            return super().compute_trajectory(inp)
+
+    sc = small_val14[0]
+    peek = _Peek(sc)
+    assert gc.get_freeze_count() == 0
+    run_scenario(sc, peek, build_observation("nonreactive"), build_controller("two_stage"), max_steps=3)
+    assert peek.frozen > 1000  # the scenario, the map, the planner, the test session
+    assert gc.get_freeze_count() == 0
 
 
 # ---------------------------------------------------------------------------- IDM planner

@@ -11,7 +11,10 @@ controller, bookkeeping) is timed separately so that the simulation overhead can
 
 from __future__ import annotations
 
+import gc
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,10 +85,30 @@ class _GoalCheck:
         return s_ego >= self.s_goal - GOAL_TOLERANCE
 
 
+@contextmanager
+def collector_frozen() -> Iterator[None]:
+    """Collect cyclic garbage now, then exempt every surviving object from the collector until the end.
+
+    A full (generation-2) collection walks every tracked object of the process: with a scenario,
+    the map, a torch model and the observation in memory that took up to 200 ms, and it fell
+    inside whichever planner call happened to allocate at the time (measured: 12 such pauses in
+    8 interplan scenarios, 1.4 s in all). Frozen, the long-lived objects are skipped and only what
+    the run creates is scanned. Reference counting still frees them; unfreezing at the end hands
+    them back to the collector, so nothing leaks across scenarios.
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def run_scenario(scenario: Scenario, planner: Planner, observation, controller, *,
                  radius: float = OBSERVATION_RADIUS, max_steps: int | None = None,
                  keep_trajectories: bool = False, on_step=None) -> tuple[SimRun, RunInfo]:
-    """Simulate ``scenario`` in closed loop.
+    """Simulate ``scenario`` in closed loop (with the collector's long-lived objects frozen:
+    :func:`collector_frozen`).
 
     Args:
         planner: a :class:`Planner`; ``initialize`` is called here.
@@ -102,6 +125,12 @@ def run_scenario(scenario: Scenario, planner: Planner, observation, controller, 
     Raises:
         PlannerError: the planner raised or returned a non-finite trajectory.
     """
+    with collector_frozen():
+        return _simulate(scenario, planner, observation, controller, radius, max_steps, keep_trajectories, on_step)
+
+
+def _simulate(scenario: Scenario, planner: Planner, observation, controller, radius: float, max_steps: int | None,
+              keep_trajectories: bool, on_step) -> tuple[SimRun, RunInfo]:
     dt = scenario.dt
     n_iter = int(round(scenario.duration_s / dt))
     if max_steps is not None:
