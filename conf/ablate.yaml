@@ -13,6 +13,11 @@ defaults:
 ablate:
   # sah_drive (the full planner, "Original") must be among them: every change is measured against it
   variants: [sah_drive, sah_rule_only, sah_learning_only, sah_score_rule, sah_scenario_rule, sah_neuron_only]
+  # the paired difference of each variant's overall score against the full planner's (the table's last
+  # column): percentile bootstrap over the scenarios both ran, seeded by `seed`
+  bootstrap:
+    resamples: 2000
+    confidence: 0.95
 
 seed: 0
 logs: false  # write one MCAP simulation log per scenario under <out>/<variant>/logs

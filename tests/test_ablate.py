@@ -15,7 +15,9 @@ from sah_cli.experiments.ablate import (
     ablation_markdown,
     ablation_table,
     check_variants,
+    paired_difference,
     pct_change,
+    scenario_scores,
 )
 from sah_cli.types import SahError
 
@@ -64,6 +66,60 @@ def test_table_rows_columns_and_percent_changes():
     assert md[7] == "| Decision Neuron | 60.5 (-0.82%) | 53.0 (20.45%) | 68.0 (-12.82%) |"
 
 
+def _results(scores: dict[str, float], failed: tuple[str, ...] = ()) -> pd.DataFrame:
+    """A results frame (scores x100 as results.csv holds them); ``failed`` ids have status failed."""
+    return pd.DataFrame({"scenario_id": list(scores), "scenario_type": [k.split("/")[1] for k in scores],
+                         "score": [float("nan") if k in failed else v for k, v in scores.items()],
+                         "status": ["failed" if k in failed else "ok" for k in scores]})
+
+
+def test_paired_difference_pairs_by_scenario_and_resamples_the_scenarios():
+    full = scenario_scores(_results({"ip/nudge/0": 80.0, "ip/nudge/1": 60.0, "ip/nudge/2": 90.0, "ip/nudge/3": 0.0}))
+    # another order, one scenario failed (counts 0), one the full planner did not run
+    var = scenario_scores(_results({"ip/nudge/3": 70.0, "ip/nudge/1": 50.0, "ip/nudge/0": 80.0, "ip/nudge/2": 1.0,
+                                    "ip/nudge/9": 99.0}, failed=("ip/nudge/2",)))
+    d = paired_difference(full, var, resamples=4000, confidence=0.9, seed=3)
+    # differences 0, -10, -90, +70 over the 4 common scenarios
+    assert d.n == 4 and d.mean == pytest.approx(-7.5)
+    rng = np.random.default_rng(3)
+    means = np.array([0.0, -10.0, -90.0, 70.0])[rng.integers(0, 4, size=(4000, 4))].mean(axis=1)
+    assert (d.lo, d.hi) == pytest.approx(tuple(np.quantile(means, [0.05, 0.95])))
+    assert d.lo < d.mean < d.hi
+    same = paired_difference(full, full)
+    assert (same.mean, same.lo, same.hi) == (0.0, 0.0, 0.0)
+    one = paired_difference(full.iloc[:1], var)
+    assert one.n == 1 and one.mean == 0.0 and np.isnan(one.lo)
+    none = paired_difference(full.iloc[:0], var)
+    assert none.n == 0 and np.isnan(none.mean)
+
+
+def test_table_with_results_ends_with_the_paired_difference():
+    ids = [f"interplan/nudge/{i}" for i in range(3)]
+    res = {"sah_drive": _results(dict(zip(ids, [80.0, 60.0, 100.0]))),
+           "sah_neuron_only": _results(dict(zip(ids, [80.0, 90.0, 100.0]))),
+           "sah_rule_only": _results(dict(zip(ids, [0.0, 60.0, 40.0])))}
+    from sah_cli.reports.tables import summary_frame
+
+    summaries = {v: summary_frame(r) for v, r in res.items()}
+    t = ablation_table(summaries, "interplan", res, resamples=500, seed=0)
+    assert list(t.columns)[-4:] == ["diff", "diff_lo", "diff_hi", "paired"]
+    r = t.set_index("variant")
+    assert r.loc["sah_neuron_only", "diff"] == pytest.approx(10.0)  # (0 + 30 + 0) / 3
+    assert r.loc["sah_rule_only", "diff"] == pytest.approx(-140.0 / 3)  # (-80 + 0 - 60) / 3
+    assert r.loc["sah_rule_only", "diff"] == pytest.approx(r.loc["sah_rule_only", "interPlan"]
+                                                           - r.loc["sah_drive", "interPlan"])
+    assert r.loc["sah_drive", ["diff", "diff_lo", "diff_hi"]].tolist() == [0.0, 0.0, 0.0]
+    assert (r["paired"] == 3).all()
+    lo, hi = r.loc["sah_neuron_only", ["diff_lo", "diff_hi"]]
+    assert 0.0 <= lo <= 10.0 <= hi <= 30.0
+    md = ablation_markdown(t).splitlines()
+    assert md[0] == "| Variant | interPlan | nudge | Δ vs Original [CI] |"
+    assert md[2] == "| Original | 80.0 | 80.0 | - |"
+    assert md[4].startswith("| Decision Neuron | 90.0 (12.50%) | 90.0 (12.50%) | +10.0 [+")
+    with pytest.raises(SahError, match="no per-scenario results for sah_rule_only"):
+        ablation_table(summaries, "interplan", {k: v for k, v in res.items() if k != "sah_rule_only"})
+
+
 def test_type_order_follows_the_summaries_and_other_splits_name_the_overall_column():
     full = _summary({"starting_left_turn": 80.0, "stopping_with_lead": 90.0})
     # a variant whose types come in another order, one missing and a type the full planner lacks
@@ -108,6 +164,8 @@ def test_percent_change_edges_and_variant_checks():
     (["planner=idm"], "ablate.variants"),
     (["--split", "mini"], "training log pool"),
     (["max_steps=0"], "max_steps"),
+    (["ablate.bootstrap.confidence=1.5"], "ablate.bootstrap.confidence must be in (0, 1), got 1.5"),
+    (["ablate.bootstrap.resamples=0"], "ablate.bootstrap.resamples must be >= 1"),
 ])
 def test_bad_input_is_one_line_exit_2_before_any_work(args, text, tmp_path, capsys):
     cache = tmp_path / "cache"
@@ -160,12 +218,15 @@ def test_ablate_end_to_end_and_resume(small_interplan, cache_dir, tmp_path, one_
     t = pd.read_csv(out / "ablation.csv")
     assert list(t["name"]) == ["Original", "Rule-Based"] and list(t["scenarios"]) == [2, 2]
     assert list(t.columns)[4:] == ["interPlan", "interPlan_pct", "construction_zone", "construction_zone_pct",
-                                   "accident_zone", "accident_zone_pct"]
-    assert all(t[c].dtype.kind == "f" for c in t.columns[4:])  # numeric, not "62.0 (-3.13%)" strings
+                                   "accident_zone", "accident_zone_pct", "diff", "diff_lo", "diff_hi", "paired"]
+    assert list(t["paired"]) == [2, 2]
+    # numeric, not "62.0 (-3.13%)" strings
+    assert all(t[c].dtype.kind == "f" for c in t.columns[4:-1]) and t["paired"].dtype.kind == "i"
     md = (out / "ablation.md").read_text()
     # stdout carries the ablation table alone (each variant's own summary went to stderr)
     assert buf.getvalue() in md and buf.getvalue().startswith("| Variant | interPlan |")
     assert "| Rule-Based |" in buf.getvalue() and "scenario_type" not in buf.getvalue()
+    assert "Δ vs Original [CI]" in buf.getvalue() and "percentile bootstrap interval" in md
 
     # a rerun simulates nothing again: every row file is the one written the first time
     rows = sorted((out).glob("*/rows/*.json"))

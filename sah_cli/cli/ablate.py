@@ -29,7 +29,11 @@ def compose_variants(overrides: list[str], out: Path,
         if ov.split("=", 1)[0].lstrip("+~") == "planner":
             raise SahError("sah ablate runs SAH-Drive's variants; pick them with ablate.variants=[...], not planner=")
     base = compose("ablate", overrides)
-    variants = check_variants(OmegaConf.to_container(base.ablate, resolve=True).get("variants"))
+    from sah_cli.reports.stats import check_bootstrap
+
+    abl = OmegaConf.to_container(base.ablate, resolve=True)
+    variants = check_variants(abl.get("variants"))
+    check_bootstrap(abl.get("bootstrap"), "ablate.bootstrap")
     name = base.split.name
     if name not in REAL and split_spec(name, per_type=base.split.per_type).kind == "training":
         raise SahError(f"split '{name}' is a training log pool; ablate on a benchmark split "
@@ -53,7 +57,12 @@ def run_ablate(base: DictConfig, cfgs: dict[str, DictConfig], out: Path) -> int:
     err = Console(stderr=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(base))
-    md = run_ablation(cfgs, out, base.split.name, run_simulate, say=err.print, simulate_stdout=sys.stderr)
+    from sah_cli.reports.stats import check_bootstrap
+
+    resamples, confidence = check_bootstrap(OmegaConf.to_container(base.ablate, resolve=True).get("bootstrap"),
+                                            "ablate.bootstrap")
+    md = run_ablation(cfgs, out, base.split.name, run_simulate, say=err.print, simulate_stdout=sys.stderr,
+                      resamples=resamples, confidence=confidence, seed=int(base.seed))
     print(md, end="")
     err.print(f"ablation table in {out / 'ablation.md'} and {out / 'ablation.csv'}")
     return 0

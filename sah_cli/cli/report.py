@@ -31,19 +31,14 @@ def split_arguments(items: list[str]) -> tuple[list[Path], list[str]]:
 def settings(cfg: DictConfig):
     """The report settings from the composed config; SahError for a bad value."""
     from sah_cli.reports.report import Settings
+    from sah_cli.reports.stats import check_bootstrap
 
     rep = OmegaConf.to_container(cfg.report, resolve=True)
-    boot = rep.get("bootstrap") or {}
+    resamples, confidence = check_bootstrap(rep.get("bootstrap"), "report.bootstrap")
     try:
-        resamples = int(boot.get("resamples"))
-        confidence = float(boot.get("confidence"))
         seed = int(cfg.seed)
     except (TypeError, ValueError):
-        raise SahError("report.bootstrap.resamples, report.bootstrap.confidence and seed must be numbers") from None
-    if resamples < 1:
-        raise SahError(f"report.bootstrap.resamples must be >= 1, got {resamples}")
-    if not 0.0 < confidence < 1.0:
-        raise SahError(f"report.bootstrap.confidence must be in (0, 1), got {confidence}")
+        raise SahError(f"seed must be an integer, got {cfg.seed}") from None
     tables = rep.get("tables")
     tables = [tables] if isinstance(tables, (int, str)) else list(tables or [])
     try:

@@ -6,9 +6,12 @@ Pure functions of arrays; the only randomness is a ``numpy.random.Generator`` se
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from sah_cli.types import SahError
 
 
 @dataclass(frozen=True)
@@ -60,3 +63,19 @@ def cell_stats(scores: np.ndarray, resamples: int, confidence: float, seed: int)
     lo, hi = bootstrap_ci(per_scenario, resamples, confidence, seed)
     sd = float(np.std(s.mean(axis=0), ddof=1)) if k > 1 else float("nan")
     return CellStats(float(per_scenario.mean()), lo, hi, n, k, sd)
+
+
+def check_bootstrap(boot: Mapping | None, key: str) -> tuple[int, float]:
+    """``(resamples, confidence)`` from a config mapping ``{resamples, confidence}`` found at ``key``
+    (e.g. ``report.bootstrap``); SahError (one line naming the key) for a missing or bad value."""
+    boot = boot or {}
+    try:
+        resamples = int(boot.get("resamples"))
+        confidence = float(boot.get("confidence"))
+    except (TypeError, ValueError):
+        raise SahError(f"{key}.resamples and {key}.confidence must be numbers") from None
+    if resamples < 1:
+        raise SahError(f"{key}.resamples must be >= 1, got {resamples}")
+    if not 0.0 < confidence < 1.0:
+        raise SahError(f"{key}.confidence must be in (0, 1), got {confidence}")
+    return resamples, confidence
