@@ -172,6 +172,25 @@ def test_seeds_of_one_configuration_are_pooled_and_repeats_left_out(tmp_path):
     assert f"{c} repeats {b}" in note and "different scores: left out" in note
 
 
+def test_seeds_of_a_sampling_planner_are_pooled(tmp_path):
+    # SAH-Drive and Diffusion-ES carry the run's seed in their own config (planner.seed: ${seed})
+    def sah(seed: int) -> dict:
+        return {"name": "sah_drive", "seed": seed, "regulator": {"n_max": 256}}
+
+    a = _run(tmp_path, "s0", sah(0), "interplan", "interplan", _ip({"nudge": [60.0, 80.0]}), seed=0)
+    b = _run(tmp_path, "s1", sah(1), "interplan", "interplan", _ip({"nudge": [70.0, 90.0]}), seed=1)
+    other = _run(tmp_path, "n128", {**sah(2), "regulator": {"n_max": 128}}, "interplan", "interplan",
+                 _ip({"nudge": [10.0, 10.0]}), seed=2)
+    rep = _report([a, b, other])
+    t = rep.table1.set_index("planner")
+    assert list(t.index) == ["sah_drive (1)", "sah_drive (2)"]
+    assert t.loc["sah_drive (1)", "seeds"] == "0;1" and t.loc["sah_drive (1)", "nudge"] == 75.0
+    assert t.loc["sah_drive (2)", "seeds"] == "2"
+    # the flag names the key that differs, not the seed
+    [flag] = [n for n in rep.collection.notes if "row of its own" in n]
+    assert "planner.regulator.n_max 256 vs 128" in flag and "seed" not in flag.split("[runs:")[0]
+
+
 # ---------------------------------------------------------------------------------------------
 # mismatches
 

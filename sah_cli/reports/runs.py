@@ -198,6 +198,10 @@ def _load_config(path: Path) -> dict:
     return data
 
 
+def _int_or_none(v) -> int | None:
+    return int(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and float(v).is_integer() else None
+
+
 def _text(v) -> str | None:
     return None if v is None or (isinstance(v, float) and np.isnan(v)) else str(v)
 
@@ -225,8 +229,14 @@ def load_run(path: Path) -> list[RunPart]:
     df = df.assign(_score=score.where(ok, 0.0).astype(float), _failed=(~ok).astype(int))
     for c in ("split", "planner", "observation", "scenario_id", "scenario_type"):
         df[c] = df[c].astype(str)
-    seed = cfg.get("seed")
-    seed = int(seed) if isinstance(seed, (int, float)) and not isinstance(seed, bool) else None
+    seed = _int_or_none(cfg.get("seed"))
+    # a sampling planner carries the run's seed in its own config (planner.seed: ${seed}); it is the
+    # seed of that planner's samples, so it names the part's seed and stays out of the configuration
+    # compared for pooling (seeds of one configuration are pooled, not told apart)
+    planner_cfg = dict(cfg.get("planner") or {})
+    if "seed" in planner_cfg:
+        planner_seed = _int_or_none(planner_cfg.pop("seed"))
+        seed = planner_seed if planner_seed is not None else seed
     parts = []
     for (split, obs, planner), g in df.groupby(["split", "observation", "planner"], sort=True):
         if g["scenario_id"].duplicated().any():
@@ -244,7 +254,6 @@ def load_run(path: Path) -> list[RunPart]:
             part_seed = seeds.pop() if seeds else seed
         controllers = sorted(set(g["controller"].astype(str))) if "controller" in g.columns else []
         controller = ",".join(controllers) if controllers else str((cfg.get("controller") or {}).get("name"))
-        planner_cfg = cfg.get("planner") or {}
         row_config = {"planner": planner_cfg, "controller": controller, "max_steps": cfg.get("max_steps")}
         if planner in MODEL_PLANNERS or planner_cfg.get("inner") in MODEL_PLANNERS:
             row_config["model"] = cfg.get("model")
