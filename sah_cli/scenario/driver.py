@@ -145,6 +145,9 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
         ego_lane = np.zeros(T, np.int64)
         ego_s = np.zeros(T)
         trigger_s: dict = {}  # (id(path), pedestrian) -> (path, arc length of its start on the path)
+        # each pedestrian's walk: its length and heading (constant over the run)
+        walk_length = [float(np.linalg.norm(ped.end - ped.start)) for ped in self.peds]
+        walk_heading = [float(np.arctan2(*(ped.end - ped.start)[::-1])) for ped in self.peds]
         for step in range(T):
             t = step * DT
             # pedestrians
@@ -162,8 +165,7 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
                             ped_started[m] = t
                     elif ped.trigger_distance is None and t >= ped.start_time:
                         ped_started[m] = t
-                length = float(np.linalg.norm(ped.end - ped.start))
-                heading = float(np.arctan2(*(ped.end - ped.start)[::-1]))
+                length, heading = walk_length[m], walk_heading[m]
                 if ped_started[m] >= 0:
                     walked = min(ped.speed * (t - ped_started[m]), length)
                     ped_xy[m] = ped.start + (ped.end - ped.start) * (walked / max(length, 1e-6))
@@ -198,11 +200,10 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
                 if veh.slow_down is not None:  # a cut-in car slowing down gently after its change
                     t0, v_start, rate = veh.slow_down
                     v0 = max(v0, v_start - rate * (t - t0))
-                a = float(idm_accel(np.array(veh.v), np.array(v0), np.array(gap), np.array(v_lead),
-                                    self._idm_params(veh)))
+                a = idm_accel(veh.v, v0, gap, v_lead, self._idm_params(veh))
                 # the ego brakes like a careful driver (its log is scored for comfort); traffic can
                 # brake harder
-                acc[i] = np.clip(a, -EGO_DECEL_MAX if veh.spec.is_ego else -6.0, veh.spec.params.a_max)
+                acc[i] = min(max(a, -EGO_DECEL_MAX if veh.spec.is_ego else -6.0), veh.spec.params.a_max)
             # record, then integrate the reference and track it with the bicycle
             for i, veh in enumerate(self.vehs):
                 rec[i, step] = [veh.x, veh.y, veh.yaw, veh.v, veh.a, veh.steer, float(veh.valid)]

@@ -45,7 +45,7 @@ class LaneChanges:
             return
         gap, v_lead = self._lead(i, veh, occ, t, step)
         p = self._idm_params(veh)
-        a_cur = float(idm_accel(np.array(veh.v), np.array(self._v0(veh)), np.array(gap), np.array(v_lead), p))
+        a_cur = idm_accel(veh.v, self._v0(veh), gap, v_lead, p)
         best = None
         n_cur = self._changes_needed(spec, lane_id)
         for side in (lane.left, lane.right):
@@ -63,12 +63,10 @@ class LaneChanges:
             # incentive: own acceleration gain, politeness towards the new follower, route urgency
             tmp = Vehicle(spec=spec, path=new_path, s=s_new, v=veh.v, index=i)
             gap_n, v_n = self._lead(i, tmp, occ, t, step)
-            a_new = float(idm_accel(np.array(veh.v), np.array(self._v0(tmp, self._envelope(tmp))),
-                                    np.array(gap_n), np.array(v_n), p))
+            a_new = idm_accel(veh.v, self._v0(tmp, self._envelope(tmp)), gap_n, v_n, p)
             if mandatory:
                 p_m = dict(p, T=p["T"] * 0.6)
-                a_new = float(idm_accel(np.array(veh.v), np.array(self._v0(tmp, self._envelope(tmp))),
-                                        np.array(gap_n), np.array(v_n), p_m))
+                a_new = idm_accel(veh.v, self._v0(tmp, self._envelope(tmp)), gap_n, v_n, p_m)
             follower = self._follower(i, new_path, s_new, occ)
             safe = gap_n > 1.0 + (0.2 if mandatory else 0.3) * veh.v
             a_f_new = a_f_old = 0.0
@@ -78,8 +76,7 @@ class LaneChanges:
                 pf = self._idm_params(vf)
                 if mandatory:
                     pf = dict(pf, T=pf["T"] * 0.6)
-                a_f_new = float(idm_accel(np.array(vf.v), np.array(self._v0(vf)), np.array(f_gap),
-                                          np.array(veh.v), pf))
+                a_f_new = idm_accel(vf.v, self._v0(vf), f_gap, veh.v, pf)
                 a_f_old = float(vf.a)
                 cautious = spec.is_ego and vf.spec.behavior == Behavior.CAUTIOUS
                 b_safe = 3.0 if (cautious or mandatory) else 2.0

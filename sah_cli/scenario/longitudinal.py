@@ -8,19 +8,27 @@ its state.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sah_cli.geometry import Array, project_points, wrap_angle
 from sah_cli.scenario.actors import UNPOSTED_LIMIT, Occupants, Vehicle
 
 
-def idm_accel(v: Array, v0: Array, gap: Array, v_lead: Array, p: dict) -> Array:
-    """IDM acceleration (exponent 4), vectorised; ``gap`` is the bumper-to-bumper distance."""
-    v0 = np.maximum(v0, 0.1)
-    s_star = p["s0"] + np.maximum(0.0, v * p["T"] + v * (v - v_lead) / (2.0 * np.sqrt(p["a"] * p["b"])))
+def idm_accel(v: float, v0: float, gap: float, v_lead: float, p: dict) -> float:
+    """IDM acceleration (exponent 4) of one driver; ``gap`` is the bumper-to-bumper distance.
+
+    Scalar (the driver calls it once per vehicle and step): the operations of the former numpy
+    form in the same order, the powers through C ``pow`` as numpy's float64 scalars did (``r * r``
+    differs from ``pow(r, 2)`` in the last bit now and then), so the expert logs are bit for bit
+    the same.
+    """
+    v0 = max(v0, 0.1)
+    s_star = p["s0"] + max(v * p["T"] + v * (v - v_lead) / (2.0 * math.sqrt(p["a"] * p["b"])), 0.0)
     free = 1.0 - (v / v0) ** 4
-    inter = (s_star / np.maximum(gap, 0.1)) ** 2
-    return p["a"] * (free - inter)
+    inter = (s_star / max(gap, 0.1)) ** 2
+    return float(p["a"] * (free - inter))
 
 
 class Longitudinal:
@@ -63,25 +71,24 @@ class Longitudinal:
         if veh.spec.is_ego and self.bypass is not None and self.bypass_accepted:
             bypassed = {-1 - k for k in self.bypass.obstacles} | {-1000 - m for m in self.bypass.pedestrians}
         by_lane = occ.by_lane if isinstance(occ, Occupants) else Occupants(occ).by_lane
-        entries = []
+        s_ego = veh.s
         for lane, off in veh.path.lane_start.items():
             if off > horizon:
                 continue
-            for e in by_lane.get(lane, ()):
-                entries.append((off + e[1], e))
-        for pos, (_lane, _s_in, v, back, owner, kind) in entries:
-            if owner == i or owner in bypassed:
-                continue
-            if pos <= veh.s or pos > horizon:
-                continue
-            gap = pos - back - s_front
-            if kind == "veh" and owner >= 0:
-                vj = self.vehs[owner]
-                # a vehicle merging into this lane from the side counts once it is mostly in it
-                if gap < best_gap and not self._yield_ignores(veh, vj, t):
-                    best_gap, best_v = gap, v
-            elif gap < best_gap:
-                best_gap, best_v = gap, 0.0
+            for _lane, s_in, v, back, owner, kind in by_lane.get(lane, ()):
+                pos = off + s_in
+                if owner == i or owner in bypassed:
+                    continue
+                if pos <= s_ego or pos > horizon:
+                    continue
+                gap = pos - back - s_front
+                if kind == "veh" and owner >= 0:
+                    vj = self.vehs[owner]
+                    # a vehicle merging into this lane from the side counts once it is mostly in it
+                    if gap < best_gap and not self._yield_ignores(veh, vj, t):
+                        best_gap, best_v = gap, v
+                elif gap < best_gap:
+                    best_gap, best_v = gap, 0.0
         if bypassed and abs(self._bypass_offset(veh.s + veh.v)) > 0.3:
             # while passing through a same-direction side lane, also follow its traffic
             for sl in self.bypass.side_lanes:

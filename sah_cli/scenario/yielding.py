@@ -24,6 +24,10 @@ from sah_cli.scenario.actors import (
 )
 from sah_cli.types import Behavior, LightState, TurnKind
 
+# the light states as plain ints: the stop-line check compares them for every vehicle and step, and
+# an IntEnum member lookup goes through EnumType.__getattr__ (Python 3.11)
+_GREEN, _YELLOW, _RED = int(LightState.GREEN), int(LightState.YELLOW), int(LightState.RED)
+
 
 class Yielding:
     """Junction rules and lane blockers of :class:`~sah_cli.scenario.driver.ExpertWorld`."""
@@ -86,14 +90,14 @@ class Yielding:
             if nxt not in prio:
                 continue
             group = self.map.lanes[nxt].light_group
-            state = self.lights[step, self.group_col[group]] if group is not None else LightState.GREEN
-            if state == LightState.RED and nxt not in vj.committed:
+            state = self.lights[step, self.group_col[group]] if group is not None else _GREEN
+            if state == _RED and nxt not in vj.committed:
                 continue  # it will stop at its line
             dist = vj.path.lane_start[nxt] - (vj.s + vj.front)
             if dist > 90.0:
                 continue
             if vj.v < 1.0:
-                if state == LightState.GREEN and dist < 8.0:
+                if state == _GREEN and dist < 8.0:
                     return True  # queued at the line on green: it goes first
                 continue
             if dist / vj.v < GIVE_WAY_GAP:
@@ -117,12 +121,12 @@ class Yielding:
             if lane.light_group is not None:
                 state = self.lights[step, self.group_col[lane.light_group]]
                 if lid not in veh.committed:
-                    if state == LightState.YELLOW:
+                    if state == _YELLOW:
                         if dist < veh.v**2 / (2 * 3.5) + 0.5:
                             veh.committed.add(lid)
                         else:
                             return start - 0.5
-                    elif state == LightState.RED:
+                    elif state == _RED:
                         return start - 0.5
             # conflicting traffic inside the junction, or no room behind the junction exit
             if dist < 15.0 and self._box_blocked(i, veh, lid):
