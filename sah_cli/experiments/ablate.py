@@ -242,13 +242,6 @@ def variant_results(run_dir: Path) -> pd.DataFrame:
     return pd.read_parquet(path)
 
 
-def variant_summary(run_dir: Path) -> pd.DataFrame:
-    """The per-type summary of one variant's run folder, from its unrounded results."""
-    from sah_cli.reports.tables import summary_frame
-
-    return summary_frame(variant_results(run_dir))
-
-
 def run_ablation(cfgs: Mapping[str, object], out: Path, split: str, simulate: Callable[[object], int],
                  say: Callable[[str], None] = print, simulate_stdout=None, resamples: int = BOOTSTRAP_RESAMPLES,
                  confidence: float = BOOTSTRAP_CONFIDENCE, seed: int = 0) -> str:
