@@ -57,12 +57,9 @@ def run_ablate(base: DictConfig, cfgs: dict[str, DictConfig], out: Path) -> int:
     err = Console(stderr=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(base))
-    from sah_cli.reports.stats import check_bootstrap
-
-    resamples, confidence = check_bootstrap(OmegaConf.to_container(base.ablate, resolve=True).get("bootstrap"),
-                                            "ablate.bootstrap")
+    boot = base.ablate.bootstrap  # checked by compose_variants
     md = run_ablation(cfgs, out, base.split.name, run_simulate, say=err.print, simulate_stdout=sys.stderr,
-                      resamples=resamples, confidence=confidence, seed=int(base.seed))
+                      resamples=int(boot.resamples), confidence=float(boot.confidence), seed=int(base.seed))
     print(md, end="")
     err.print(f"ablation table in {out / 'ablation.md'} and {out / 'ablation.csv'}")
     return 0
