@@ -42,6 +42,21 @@ def test_every_driver_module_is_built():
         assert not getattr(module, "PENDING", None) and callable(module.run), name
 
 
+def test_overrides_may_follow_the_options(capsys):
+    from sah_cli.cli.main import parse_cli
+
+    args = parse_cli(["study", "dataset-size", "--out", "X", "train.steps_per_epoch=225", "--split", "val14", "seed=1"])
+    assert args.overrides == ["dataset-size", "train.steps_per_epoch=225", "seed=1"]
+    assert str(args.out) == "X" and args.split == "val14"
+    assert parse_cli(["simulate", "seed=2"]).overrides == ["seed=2"]
+    with pytest.raises(SystemExit) as exc:  # an unknown flag is still argparse's usage error
+        parse_cli(["simulate", "seed=2", "--bogus"])
+    assert exc.value.code == 2 and "unrecognized arguments: --bogus" in capsys.readouterr().err
+    # an override after an option reaches the command: here its one-line error
+    assert main(["scenarios", "--split", "val14", "seeed=3"]) == 2
+    assert "seeed" in capsys.readouterr().err
+
+
 def test_bad_inputs_are_one_line_errors(capsys):
     assert main(["scenarios", "--split", "val15"]) == 2
     err = capsys.readouterr().err

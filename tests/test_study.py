@@ -163,8 +163,12 @@ def test_shipped_d16_is_reused_only_with_its_training_settings(tmp_path):
     assert [r.key for r in plan_study("dataset-size", [], out, compose).rows] == [
         "mini", "mini_singapore", "mini_singapore_boston"]
     assert plan_study("dataset-size", [], out, compose).rows[0].source == "shipped"
+    # one pass over the shipped run's 14,342 training windows at batch 64 is 225 steps: the same training
+    assert plan_study("dataset-size", ["train.steps_per_epoch=225"], out, compose).rows[0].source == "shipped"
+    assert plan_study("model-size", ["train.steps_per_epoch=225"], out, compose).rows[1].source == "shipped"
     # another step budget, another seed or no reuse: trained like the others
-    for ov in (["train.steps_per_epoch=100"], ["seed=1"], ["study.reuse_shipped=false"]):
+    for ov in (["train.steps_per_epoch=100"], ["train.steps_per_epoch=225", "train.batch_size=32"], ["seed=1"],
+               ["study.reuse_shipped=false"]):
         assert plan_study("model-size", ov, out, compose).rows[1].source == "trained", ov
     assert not out.exists()  # planning writes nothing
 

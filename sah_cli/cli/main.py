@@ -85,8 +85,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_cli(argv: list[str] | None = None) -> argparse.Namespace:
+    """The parsed command line. Overrides may come before and after the options
+    (``sah study dataset-size --out DIR train.epochs=2``): argparse stops its positional list at the
+    first option, so what it leaves over is taken as further overrides, in order; anything else
+    left over (an unknown ``--flag``) is argparse's usual error."""
+    parser = _parser()
+    args, rest = parser.parse_known_args(argv)
+    unknown = [r for r in rest if r.startswith("-") or args.command is None]
+    if unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    if rest:
+        args.overrides = [*args.overrides, *rest]
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = parse_cli(argv)
     tune_allocator()
     if args.command is None:
         _parser().print_help()

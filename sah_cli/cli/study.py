@@ -9,6 +9,7 @@ happens before the first training or simulation. The work is ``sah_cli.experimen
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -173,10 +174,18 @@ def _fits_shipped(ckpt: str, plain: dict, model_name: str, dataset: str, compose
 
     default = parse_settings(OmegaConf.to_container(compose("train", [f"model={model_name}", f"dataset={dataset}"]),
                                                     resolve=True)).plain()
+    payload = read_checkpoint(resolve_checkpoint(ckpt, model_name), model_name)
+    data = payload.get("dataset", {})
+    plain = dict(plain)
+    # An explicit train.steps_per_epoch equal to one pass over the shipped run's training windows
+    # trains the same weights as the default (null: one pass): the batches are the same permutation.
+    windows, batch = data.get("train_windows"), plain.get("batch_size")
+    if (default.get("steps_per_epoch") is None and isinstance(windows, int) and isinstance(batch, int) and batch > 0
+            and plain.get("steps_per_epoch") == math.ceil(windows / batch)):
+        plain["steps_per_epoch"] = None
     if settings_diff(plain, default):
         return False
-    payload = read_checkpoint(resolve_checkpoint(ckpt, model_name), model_name)
-    return payload.get("dataset", {}).get("generator_version") == GENERATOR_VERSION
+    return data.get("generator_version") == GENERATOR_VERSION
 
 
 def run_planned(plan: StudyPlan, out: Path) -> int:
