@@ -336,10 +336,10 @@ def plot_study(kind: str, table: pd.DataFrame, split: str, path: Path) -> None:
             continue
         ax.plot(x, table[c].astype(float), "o-", lw=1, ms=3, alpha=0.6, label=c)
     ax.plot(x, table[overall].astype(float), "s-", lw=2.5, ms=7, color="black", label=f"{overall} (overall)")
-    for xi, yi, name in zip(x, table[overall].astype(float), table[label]):
-        if np.isfinite(xi) and np.isfinite(yi):
-            ax.annotate(str(name), (xi, yi), textcoords="offset points", xytext=(5, 6), fontsize=9)
     finite = x[np.isfinite(x)]
+    for xi, yi, name in zip(x, table[overall].astype(float), table[label]):
+        if np.isfinite(xi) and np.isfinite(yi):  # centred under the point: long names stay inside the margins
+            ax.annotate(str(name), (xi, yi), textcoords="offset points", xytext=(0, -16), fontsize=9, ha="center")
     if len(finite) > 1 and np.all(finite > 0) and finite.max() / finite.min() > 3:
         ax.set_xscale("log")
     ax.minorticks_off()
