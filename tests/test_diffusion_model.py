@@ -78,6 +78,36 @@ def test_inference_ffn_blocks_match_autograd_path() -> None:
     torch.testing.assert_close(fast, model(*args), atol=1e-7, rtol=1e-5)
 
 
+@pytest.mark.parametrize("d", [8, 16, 32])  # head widths 1, 2, 4 (at d = 8 a rotary pair spans two heads)
+def test_inference_attention_matches_the_batched_form(d: int) -> None:
+    """The batch-innermost attention of inference equals the per-sample softmax(q k^T / sqrt(d_h)) v
+    (weights enlarged so that the logits pass +-20: the max subtraction matters)."""
+    torch.manual_seed(1)
+    layer = DiffusionProposalModel(ModelConfig(feature_dim=d, num_layers=1)).layers[0].eval()
+    for p in layer.parameters():
+        torch.nn.init.normal_(p, std=0.5)
+    x = torch.randn(71, 21, d)
+    with torch.no_grad():
+        lanes, batched = layer.attend_lanes(x), layer.attend_batched(x)
+        assert torch.equal(layer.attend(x), lanes)  # what inference uses
+    scale = float(batched.abs().max())
+    assert scale > 1.0
+    torch.testing.assert_close(lanes, batched, atol=2e-6 * scale, rtol=1e-5)  # float32 rounding of O(scale) logits
+    assert torch.equal(layer.attend(x), batched)  # with autograd (training): the batched form
+
+
+def test_inference_attention_does_not_depend_on_the_batch() -> None:
+    """A sample's attention output is the same bit for bit alone, at any position of any batch size
+    (the thread slices of the sampler need it): the lanes are padded to full vectors."""
+    torch.manual_seed(2)
+    layer = DiffusionProposalModel(ModelConfig(feature_dim=16, num_layers=1)).layers[0].eval()
+    x = torch.randn(130, 21, 16)
+    with torch.no_grad():
+        whole = layer.attend_lanes(x)
+        for lo, hi in ((0, 1), (5, 12), (64, 128), (59, 130), (129, 130)):
+            assert torch.equal(layer.attend_lanes(x[lo:hi]), whole[lo:hi]), (lo, hi)
+
+
 def test_invalid_config_is_rejected() -> None:
     with pytest.raises(ValueError, match="divisible"):
         ModelConfig(feature_dim=12, num_heads=8)

@@ -45,6 +45,12 @@ TIME_GRID = 1000.0
 #: Token rows per FFN block at inference. The [rows, ffn_dim] hidden block stays small and is reused by
 #: the allocator instead of a fresh 22 MB buffer per layer (N = 256), whose page faults cost ~25 %.
 FFN_CHUNK_ROWS = 512
+#: Inference attention keeps the batch as the innermost (contiguous) axis, padded to a multiple of
+#: this many samples, so that every elementwise op and reduction runs on full SIMD vectors for every
+#: sample: a sample's numbers then do not depend on its position in the batch or on the batch size
+#: (the thread slices of ``sampler.denoise_from`` rely on it; ``tests/test_diffusion_model.py``).
+#: 64 floats cover the unrolled loops of AVX2 (16) and AVX-512 (32) kernels.
+ATTENTION_LANES = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,7 +146,16 @@ class SelfAttentionLayer(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
 
     def attend(self, x: torch.Tensor) -> torch.Tensor:
-        """Multi-head self-attention of ``x`` ``[B, L, d]`` with RoPE on q and k; no mask."""
+        """Multi-head self-attention of ``x`` ``[B, L, d]`` with RoPE on q and k; no mask.
+
+        In eval mode without autograd: :meth:`attend_lanes` (same maths, batch-innermost layout).
+        """
+        if not (self.training or torch.is_grad_enabled()):
+            return self.attend_lanes(x)
+        return self.attend_batched(x)
+
+    def attend_batched(self, x: torch.Tensor) -> torch.Tensor:
+        """The attention as written in the paper's terms: per sample and head, softmax(q k^T / sqrt(d_h)) v."""
         b, length, d = x.shape
         q, k, v = self.qkv(x).chunk(3, dim=-1)
         q, k = self.rope(q), self.rope(k)
@@ -151,6 +166,52 @@ class SelfAttentionLayer(nn.Module):
         y = F.dropout(weights, self.dropout, self.training) @ v
         return self.out(y.transpose(1, 2).reshape(b, length, d))
 
+    def attend_lanes(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`attend_batched` computed with the batch as the innermost axis (inference only).
+
+        With head width 2 (d = 16) the batched products are 2 x 21 by 21 x 2 matrices, and the
+        softmax runs over rows of 21: per-op overhead and partial vectors, not arithmetic, set the
+        time. Here q, k, v are laid out ``[channel, token, batch]`` (the batch padded with zeros to
+        ATTENTION_LANES), the scores ``[head, query, key, batch]`` are sums of d_h broadcast products,
+        and the softmax normalisation is applied after the weighted sum of v (one division per
+        output instead of per score). Equal to :meth:`attend_batched` up to float rounding (checked
+        in the tests); per layer at B = 128 on one core 1.7-2.1x faster than
+        :meth:`attend_batched` (two interleaved timings of 2026-12-23).
+        """
+        b, length, d = x.shape
+        heads = self.heads
+        dh = d // heads
+        lanes = -(-b // ATTENTION_LANES) * ATTENTION_LANES
+        # Shape: (3d, L, lanes), the padding lanes zero (their scores are 0: finite, then discarded).
+        qkv = x.new_zeros((3 * d, length, lanes))
+        qkv[:, :, :b] = self.qkv(x).permute(2, 1, 0)
+        cos = self.rope.cos[:length].t()[:, :, None]
+        sin = self.rope.sin[:length].t()[:, :, None]
+
+        def rotate(z: torch.Tensor, scale: float) -> torch.Tensor:
+            # Channel pairs (2i, 2i+1) at token p turn by p theta_i; out[i, c] is channel 2i + c.
+            z1, z2 = z[0::2], z[1::2]
+            c, s = (cos, sin) if scale == 1.0 else (cos * scale, sin * scale)
+            out = torch.empty((d // 2, 2, length, lanes), dtype=z.dtype)
+            torch.mul(z1, c, out=out[:, 0]).addcmul_(z2, s, value=-1.0)
+            torch.mul(z1, s, out=out[:, 1]).addcmul_(z2, c)
+            return out.view(heads, dh, length, lanes)
+
+        q = rotate(qkv[:d], dh ** -0.5)
+        k = rotate(qkv[d:2 * d], 1.0)
+        v = qkv[2 * d:].view(heads, dh, length, lanes)
+        # Shape: (heads, L query, L key, lanes)
+        scores = q[:, 0, :, None] * k[:, 0, None]
+        for c in range(1, dh):
+            scores.addcmul_(q[:, c, :, None], k[:, c, None])
+        weights = scores.sub_(scores.amax(dim=2, keepdim=True)).exp_()  # unnormalised softmax
+        # Shape: (heads, d_h, L, lanes)
+        y = torch.empty((heads, dh, length, lanes), dtype=x.dtype)
+        for c in range(dh):
+            torch.sum(weights * v[:, c, None], dim=2, out=y[:, c])
+        y.div_(weights.sum(dim=2)[:, None])
+        return self.out(y.view(d, length, lanes)[:, :, :b].permute(2, 1, 0))
+
     def feed_forward(self, x: torch.Tensor) -> torch.Tensor:
         """``self.ffn(x)``; in eval mode without autograd, computed in blocks of FFN_CHUNK_ROWS tokens."""
         if self.training or torch.is_grad_enabled():
@@ -158,8 +219,10 @@ class SelfAttentionLayer(nn.Module):
         lin1, lin2 = self.ffn[0], self.ffn[3]  # the dropouts are identities in eval mode
         flat = x.reshape(-1, x.shape[-1])
         out = torch.empty_like(flat)
+        block = torch.empty((min(FFN_CHUNK_ROWS, flat.shape[0]), lin1.out_features), dtype=flat.dtype)
         for i in range(0, flat.shape[0], FFN_CHUNK_ROWS):
-            hidden = torch.addmm(lin1.bias, flat[i:i + FFN_CHUNK_ROWS], lin1.weight.t()).relu_()
+            rows = flat[i:i + FFN_CHUNK_ROWS]
+            hidden = torch.addmm(lin1.bias, rows, lin1.weight.t(), out=block[:len(rows)]).relu_()
             torch.addmm(lin2.bias, hidden, lin2.weight.t(), out=out[i:i + FFN_CHUNK_ROWS])
         return out.view_as(x)
 
