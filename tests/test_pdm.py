@@ -272,6 +272,27 @@ def test_ego_areas_match_a_brute_force_point_in_polygon():
 
 
 # ------------------------------------------------------------------------------------------ scorer terms
+def test_point_polygons_match_brute_force_where_lanes_overlap():
+    """The raster cache of the chunk index, on lanes that overlap (cells inside one, two and three
+    polygons, and cells crossed by boundaries), gives shapely's point-in-polygon pairs exactly, on
+    the first query (cells classified) and on a second one (cells cached)."""
+    from sah_cli.planners.pdm.drivable import ChunkIndex
+
+    lanes = [straight_lane(1, 0, 60, 0.0, 1), straight_lane(2, 0, 60, 1.5, 1), straight_lane(3, 20, 40, 0.8, 2),
+             straight_lane(4, 60, 0, 8.0, 3)]
+    rmap = RoadMap(name="test/overlap", lanes={ln.id: ln for ln in lanes},
+                   roadblocks={1: Roadblock(1, (1, 2)), 2: Roadblock(2, (3,)), 3: Roadblock(3, (4,))})
+    index = ChunkIndex(rmap)
+    rng = np.random.default_rng(5)
+    pts = np.column_stack([rng.uniform(-5.0, 65.0, 4000), rng.uniform(-3.0, 11.0, 4000)])
+    polys = [rmap.lanes[int(k)].polygon for k in index.keys]
+    truth = {(int(q), p) for p, poly in enumerate(polys) for q in np.flatnonzero(shapely.contains_xy(poly, *pts.T))}
+    for _ in range(2):
+        qi, poly = index.point_polygons(pts)
+        assert len(qi) == len(truth) and set(zip(qi.tolist(), poly.tolist())) == truth
+    assert max(len(key) for key in index._sets) == 3  # some uniform cells lie inside all of lanes 1, 2, 3
+
+
 def test_collision_with_a_stopped_car_ahead_is_at_fault_and_recorded():
     st = states_line(0.0, 0.0, 10.0)
     res = pdm_score(st, [{"x": 25.0, "y": 0.0}])

@@ -148,21 +148,31 @@ class ChunkIndex:
         keep = inside & ~mixed[pf]
         cf, owner = pf[keep], self.owner[pc[keep]]
         if len(cf):
+            # sorted by cell, then owner; a cell's key is its sorted distinct owners
             order = np.lexsort((owner, cf))
             cf, owner = cf[order], owner[order]
+            dup = np.r_[False, (cf[1:] == cf[:-1]) & (owner[1:] == owner[:-1])]
+            cf, owner = cf[~dup], owner[~dup]
             starts = np.flatnonzero(np.r_[True, cf[1:] != cf[:-1]])
-            new = False
-            for cell, members in zip(cf[starts], np.split(owner, starts[1:])):
-                key = tuple(int(m) for m in np.unique(members))
-                sid = self._set_id.get(key)
-                if sid is None:
-                    sid = self._set_id[key] = len(self._sets)
-                    self._sets.append(key)
-                    new = True
-                codes[cell] = 2 + sid
-            if new:
+            counts = np.diff(np.r_[starts, len(cf)])
+            before = len(self._sets)
+            single = counts == 1  # most cells lie inside one polygon: one lookup per distinct owner
+            owners, inverse = np.unique(owner[starts[single]], return_inverse=True)
+            sids = np.array([self._set_of((int(o),)) for o in owners], dtype=np.int64)
+            codes[cf[starts[single]]] = 2 + sids[inverse]
+            for s, c in zip(starts[~single], counts[~single]):
+                codes[cf[s]] = 2 + self._set_of(tuple(int(m) for m in owner[s:s + c]))
+            if len(self._sets) > before:
                 self._index_sets()
         self.codes[cells] = codes
+
+    def _set_of(self, key: tuple[int, ...]) -> int:
+        """The id of polygon set ``key`` (sorted polygon indices), registered if new."""
+        sid = self._set_id.get(key)
+        if sid is None:
+            sid = self._set_id[key] = len(self._sets)
+            self._sets.append(key)
+        return sid
 
     def point_polygons(self, points: Array) -> tuple[np.ndarray, np.ndarray]:
         """Every (point, polygon) containment of points ``[Q, 2]`` (polygon = index into ``keys``)."""
