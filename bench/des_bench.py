@@ -65,10 +65,10 @@ def bench_des(cache: Path | None = None, per_type: int = 1, max_steps: int = 6, 
                  "des_bench_load_average": [round(load_before, 1), round(os.getloadavg()[0], 1)]}
     for key in cfgs:
         c = np.asarray(calls[key])
-        out[f"{key}_interplan_replan_call_median_ms"] = round(float(np.median(c)), 1)
-        out[f"{key}_interplan_slowest_call_ms"] = round(float(c.max()), 1)
-        out[f"{key}_interplan_replan_calls"] = int(len(c))
-        out[f"{key}_interplan_realtime_factor"] = round(total[key] / 1e3 / sim_s[key], 3)
+        out[f"des_bench_{key}_interplan_replan_call_median_ms"] = round(float(np.median(c)), 1)
+        out[f"des_bench_{key}_interplan_slowest_call_ms"] = round(float(c.max()), 1)
+        out[f"des_bench_{key}_interplan_replan_calls"] = int(len(c))
+        out[f"des_bench_{key}_interplan_realtime_factor"] = round(total[key] / 1e3 / sim_s[key], 3)
     return out
 
 

@@ -105,8 +105,25 @@ def bench_simulate_cli(cache: Path) -> dict:
         return {"simulate_interplan_idm_wall_s": round(time.perf_counter() - t, 1)}
 
 
+class BenchResults(dict):
+    """The figures of one run; a key set twice is an error (two benches naming one figure would
+    silently report the later one: until 2026-12-23 the Diffusion-ES bench's 6-step SAH-Drive runs
+    overwrote the SAH-Drive bench's interplan slowest call, replanning median and real-time factor)."""
+
+    def update(self, other: dict) -> None:  # type: ignore[override]
+        twice = sorted(set(self) & set(other))
+        if twice:
+            raise KeyError(f"bench figures reported twice: {', '.join(twice)}")
+        super().update(other)
+
+    def __setitem__(self, key, value) -> None:
+        if key in self:
+            raise KeyError(f"bench figure reported twice: {key}")
+        super().__setitem__(key, value)
+
+
 def main() -> None:
-    results = {"cpu_count": os.cpu_count()}
+    results = BenchResults(cpu_count=os.cpu_count())
     results.update(bench_towns())
     with tempfile.TemporaryDirectory() as tmp:
         results.update(bench_generation(Path(tmp)))

@@ -136,6 +136,11 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
         plan_ms = {"pdm": [], "sah": []}
         learning = []
         n_max_calls: list[float] = []  # learning calls with N = n_max (the regulator's largest batch)
+        by_n: dict[int, list[float]] = {}  # learning calls per N (where the planning time goes)
+        rule_calls: list[float] = []  # rule step only
+        reuse_calls: list[float] = []  # frames that return the previous trajectory
+        load_before = os.getloadavg()[0]
+        t_wall = time.perf_counter()
         for sc in load_split(split_spec(split), cache, per_type_limit=per_type, workers=2):
             for key, cfg in (("pdm", pdm), ("sah", sah)):
                 run, info = _run(sc, cfg, obs)
@@ -145,6 +150,13 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
                     learning.append(info.mode_fraction("learning"))
                     n_max_calls.extend(ms for ms, fr in zip(info.planner_ms, info.frames)
                                        if fr.get("learning_step") and fr.get("n_proposals") == n_max)
+                    for ms, fr in zip(info.planner_ms, info.frames):
+                        if fr.get("learning_step"):
+                            by_n.setdefault(int(fr["n_proposals"]), []).append(ms)
+                        elif fr.get("rule_step"):
+                            rule_calls.append(ms)
+                        else:
+                            reuse_calls.append(ms)
         rtf = {k: sum(v) / 1e3 / t_sim[k] for k, v in plan_ms.items()}
         calls = np.array(plan_ms["sah"])
         out.update({
@@ -156,6 +168,17 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
             f"pdm_closed_{split}_realtime_factor": round(rtf["pdm"], 3),
             f"sah_over_pdm_{split}_planning_time_ratio": round(rtf["sah"] / rtf["pdm"], 2),
             f"sah_{split}_learning_activation": round(float(np.mean(learning)), 3),
+            # per N: [learning calls, median ms, total s]
+            f"sah_{split}_learning_calls_by_n": {n: [len(v), round(float(np.median(v)), 1), round(sum(v) / 1e3, 1)]
+                                                 for n, v in sorted(by_n.items())},
+            # rule-step-only calls and reused-trajectory frames: [calls, median ms, total s]
+            f"sah_{split}_rule_calls": [len(rule_calls), round(float(np.median(rule_calls)), 1),
+                                        round(sum(rule_calls) / 1e3, 1)],
+            f"sah_{split}_reuse_frames": [len(reuse_calls), round(float(np.median(reuse_calls)), 2),
+                                          round(sum(reuse_calls) / 1e3, 1)],
+            f"sah_{split}_simulated_s": round(t_sim["sah"], 1),
+            f"sah_{split}_wall_s": round(time.perf_counter() - t_wall, 1),
+            f"sah_{split}_load_average": [round(load_before, 1), round(os.getloadavg()[0], 1)],
         })
     out["sah_budget_slowest_call_ms"] = 500.0
     out["sah_budget_realtime_factor_val14"] = 0.5
