@@ -243,6 +243,34 @@ def test_batch_split_over_threads_gives_the_same_numbers(model16: DiffusionPropo
         torch.set_num_threads(before)
 
 
+def test_a_batch_too_small_to_split_runs_on_one_thread(model16: DiffusionProposalModel, monkeypatch) -> None:
+    """N < 2 MIN_PARALLEL_SLICE: the DDIM loop sees one torch thread (torch's own split of small ops
+    collapses under load); the numbers equal a one-thread caller's and the caller's count comes back."""
+    import sah_cli.planners.diffusion.sampler as sampler_mod
+
+    seen: list[int] = []
+    loop = sampler_mod._ddim_loop
+
+    def spy(*args):
+        seen.append(torch.get_num_threads())
+        return loop(*args)
+
+    monkeypatch.setattr(sampler_mod, "_ddim_loop", spy)
+    sched = NoiseSchedule()
+    n = 2 * MIN_PARALLEL_SLICE - 1
+    before = torch.get_num_threads()
+    try:
+        draws = {}
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            draws[threads] = sample_actions(model16, sched, _history(), n, steps=2,
+                                            generator=torch.Generator().manual_seed(5))
+            assert torch.get_num_threads() == threads
+        assert seen == [1, 1] and torch.equal(draws[1], draws[2])
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.slow  # about 40 s on 2 cores (2 minutes when they are shared); `make test-full`
 def test_tiny_model_overfits_one_batch() -> None:
     torch.manual_seed(0)

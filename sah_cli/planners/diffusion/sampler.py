@@ -220,15 +220,13 @@ def _ddim_parallel(model: DiffusionProposalModel, schedule: NoiseSchedule, hist:
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    def run() -> torch.Tensor:
         with ThreadPoolExecutor(max_workers=slices, thread_name_prefix="sah-ddim") as pool:
             futures = [pool.submit(_ddim_loop, model, schedule, h, xs, timesteps, 0.0, None)
                        for h, xs in zip(hist.tensor_split(slices), x.tensor_split(slices))]
             return torch.cat([f.result() for f in futures])
-    finally:
-        torch.set_num_threads(before)
+
+    return _single_threaded(run)
 
 
 def denoise_from(model: DiffusionProposalModel, schedule: NoiseSchedule, history: TensorOrArray, x: torch.Tensor,
@@ -256,9 +254,28 @@ def denoise_from(model: DiffusionProposalModel, schedule: NoiseSchedule, history
         slices = parallel_slices(n, eta, device)
         if slices > 1:
             return _ddim_parallel(model, schedule, hist, x, timesteps, slices)
+        if device.type == "cpu" and n < 2 * MIN_PARALLEL_SLICE and torch.get_num_threads() > 1:
+            return _single_threaded(_ddim_loop, model, schedule, hist, x, timesteps, eta, generator)
         return _ddim_loop(model, schedule, hist, x, timesteps, eta, generator)
     finally:
         model.train(was_training)
+
+
+def _single_threaded(fn, *args):
+    """``fn(*args)`` with one torch intra-op thread, the caller's count restored after.
+
+    A batch too small to split (N < 2 MIN_PARALLEL_SLICE, e.g. the regulator's N_min = 32) runs on
+    one thread: torch's own 2-thread split of its small ops gained 16 % on a quiet 2-core machine
+    (N = 32: 85.1 -> 73.5 ms) but made it 3x slower with one other busy process (86.0 vs 254.4 ms,
+    2026-12-23; calls of 8.7 s in a loaded make bench), its threads spinning while they wait for
+    each other. The numbers are the same bit for bit with 1 or 2 threads (tested).
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return fn(*args)
+    finally:
+        torch.set_num_threads(before)
 
 
 def truncated_timesteps(k: int, stride: int = 1) -> list[int]:
