@@ -135,7 +135,6 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
         t_sim = {"pdm": 0.0, "sah": 0.0}
         plan_ms = {"pdm": [], "sah": []}
         learning = []
-        n_max_calls: list[float] = []  # learning calls with N = n_max (the regulator's largest batch)
         by_n: dict[int, list[float]] = {}  # learning calls per N (where the planning time goes)
         rule_calls: list[float] = []  # rule step only
         reuse_calls: list[float] = []  # frames that return the previous trajectory
@@ -148,8 +147,6 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
                 plan_ms[key].extend(info.planner_ms)
                 if key == "sah":
                     learning.append(info.mode_fraction("learning"))
-                    n_max_calls.extend(ms for ms, fr in zip(info.planner_ms, info.frames)
-                                       if fr.get("learning_step") and fr.get("n_proposals") == n_max)
                     for ms, fr in zip(info.planner_ms, info.frames):
                         if fr.get("learning_step"):
                             by_n.setdefault(int(fr["n_proposals"]), []).append(ms)
@@ -158,6 +155,7 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
                         else:
                             reuse_calls.append(ms)
         rtf = {k: sum(v) / 1e3 / t_sim[k] for k, v in plan_ms.items()}
+        n_max_calls = by_n.get(n_max, [])  # learning calls with N = n_max (the regulator's largest batch)
         calls = np.array(plan_ms["sah"])
         out.update({
             f"sah_{split}_slowest_call_ms": round(float(calls.max()), 1),
