@@ -111,10 +111,8 @@ class BenchResults(dict):
     overwrote the SAH-Drive bench's interplan slowest call, replanning median and real-time factor)."""
 
     def update(self, other: dict) -> None:  # type: ignore[override]
-        twice = sorted(set(self) & set(other))
-        if twice:
-            raise KeyError(f"bench figures reported twice: {', '.join(twice)}")
-        super().update(other)
+        for key, value in other.items():
+            self[key] = value
 
     def __setitem__(self, key, value) -> None:
         if key in self:
