@@ -156,15 +156,24 @@ def test_route_follows_the_expert(small_val14):
             return {sc.map.lanes[x].roadblock for x in sc.map.lanes_containing(xy)}
 
         # geometrically: every expert pose from t = 0 on lies in a lane of the route, which it
-        # visits in order (starting in route[0]; a pose may also touch overlapping junction lanes)
+        # visits in order (starting in route[0]; a pose may also touch overlapping junction lanes),
+        # or, while it passes a blocking vehicle through the oncoming lane (gen-13), in the
+        # oncoming roadblock of the route's
+        oncoming_pass = sc.meta.get("hard_tail_blocking", {}).get("pass") == "oncoming"
         i = 0
         for k in range(HISTORY_STEPS, sc.num_steps):
             here = roadblocks_at(sc.ego[k, :2])
             while i + 1 < len(sc.route) and sc.route[i + 1] in here:
                 i += 1
+            if oncoming_pass and sc.route[i] not in here:
+                onc = {sc.map.lanes[ln.oncoming].roadblock for ln in
+                       (sc.map.lanes[x] for x in sc.map.roadblocks[sc.route[i]].lanes) if ln.oncoming in sc.map.lanes}
+                assert here & onc, (sc.id, k, sc.route[i], here)
+                continue
             assert sc.route[i] in here, (sc.id, k, sc.route[i], here)
-        # the goal lies in the route roadblock the expert ends in, and the goal lanes are its lanes
-        assert sc.route[i] in roadblocks_at(sc.goal[:2]), sc.id
+        # the goal lies in the route roadblock the expert ends in (or beside it, in the oncoming
+        # lane, when the log ends during such a pass), and the goal lanes are its lanes
+        assert sc.route[i] in roadblocks_at(sc.goal[:2]) or oncoming_pass, sc.id
         assert set(sc.goal_lanes) == set(sc.map.roadblocks[sc.route[i]].lanes), sc.id
 
 
@@ -397,6 +406,32 @@ def test_a_lane_blocking_vehicle_is_passed_by_the_expert_through_the_next_lane_a
     assert _pdm_final_s(sc, ln) < s_obs - st.length / 2 - 1.0, "PDM-Closed stops behind it"
 
 
+def test_on_a_street_with_one_lane_each_way_the_blocking_vehicle_is_passed_through_the_oncoming_lane():
+    """gen-13: where the ego's lane has no same-direction neighbour the expert's pass of the
+    blocking vehicle goes through the oncoming lane once the gap there is clear; PDM-Closed waits."""
+    from sah_cli.scenario.recipes.common import Plan, ego_spec, lanes_where, realise, route_from, town_map
+    from sah_cli.scenario.recipes.hard_tail import blocking_vehicle
+
+    m = town_map("pittsburgh", 0)
+    lanes = lanes_where(m, lambda ln: not ln.is_connector and ln.left is None and ln.right is None
+                        and ln.oncoming is not None and ln.length > 150 and np.ptp(np.unwrap(ln.headings)) < 0.02)
+    lane = lanes[0]
+    ln = m.lanes[lane]
+    rng = np.random.default_rng(1)
+    plan = Plan(town="pittsburgh", map=m, duration_s=15.0,
+                vehicles=[ego_spec(m, lane, 5.0, 9.0, route_from(m, lane, 400.0, rng), rng)])
+    assert blocking_vehicle(plan, rng)
+    assert plan.bypass.side_lanes == (ln.oncoming,) and plan.meta["hard_tail_blocking"]["pass"] == "oncoming"
+    st = plan.statics[0]
+    sc, log = realise(plan, "val14/high_magnitude_speed/995", "high_magnitude_speed", 0, rng)
+    assert expert_problems(sc, log) == []
+    s_obs = float(project_points(ln.centerline, ln.s, np.array([[st.x, st.y]]))[0][0])
+    s_ego, lat_ego = project_points(ln.centerline, ln.s, sc.ego[:, :2])
+    past = s_ego > s_obs + st.length
+    assert past.any() and lat_ego[s_ego < s_obs + st.length].max() > 2.0, "past it, over the centre line"
+    assert _pdm_final_s(sc, ln) < s_obs - st.length / 2 - 1.0, "PDM-Closed stops behind it"
+
+
 def test_a_stepping_out_pedestrian_crosses_ahead_of_the_expert_with_its_real_velocity():
     """The hard tail's mid-block pedestrian: from the kerb between two parked cars, timed on the
     expert's approach, logged (not scripted: its velocity is reported), and the expert lets it pass."""
@@ -439,6 +474,43 @@ def test_the_hard_tail_cut_in_is_a_scripted_change_into_the_ego_lane():
     sc, log = realise(plan, "val14/high_magnitude_speed/997", "high_magnitude_speed", 0, rng)
     assert expert_problems(sc, log) == []
     assert log.vehicle_lanes[0][:2] == (ln.left, ego_lane), "it ends up in the ego's lane"
+
+
+def test_a_kerb_lane_cyclist_is_overtaken_by_the_expert_and_followed_by_pdm_closed():
+    """The hard tail's cyclist (gen-13): a logged bicycle riding near the kerb of the ego's lane;
+    the expert overtakes it through the offside lane, PDM-Closed (no lane change, and no
+    lateral-offset proposal clear of it at 0.39 m from the centreline) follows it."""
+    from sah_cli.scenario.recipes.common import Plan, ego_spec, lanes_where, realise, route_from, town_map
+    from sah_cli.scenario.recipes.hard_tail import CYCLIST_KERB, CYCLIST_SPEED, kerb_lane_cyclist
+    from sah_cli.sim.observations import build_observation
+
+    m = town_map("singapore", 0)  # left-hand traffic: the kerb is on the left
+    lanes = lanes_where(m, lambda ln: not ln.is_connector and ln.left is None and ln.right is not None
+                        and ln.length > 200 and np.ptp(np.unwrap(ln.headings)) < 0.02)
+    lane = lanes[0]
+    ln = m.lanes[lane]
+    rng = np.random.default_rng(0)
+    plan = Plan(town="singapore", map=m, duration_s=15.0,
+                vehicles=[ego_spec(m, lane, 5.0, 10.0, route_from(m, lane, 400.0, rng), rng)])
+    keep_clear = kerb_lane_cyclist(plan, rng)
+    assert keep_clear and len(plan.vehicles) == 2 and plan.vehicles[0].overtakes
+    bike = plan.vehicles[1]
+    assert bike.agent_type == AgentType.BICYCLE and bike.lane == lane and not bike.lane_changes
+    assert CYCLIST_SPEED[0] <= bike.speed <= CYCLIST_SPEED[1]
+    assert ln.width / 2 - CYCLIST_KERB[1] <= bike.lateral <= ln.width / 2 - CYCLIST_KERB[0], "towards the kerb (left)"
+    sc, log = realise(plan, "val14/high_magnitude_speed/996", "high_magnitude_speed", 0, rng)
+    assert expert_problems(sc, log) == []
+    k = int(np.flatnonzero(sc.agents.types == AgentType.BICYCLE)[0])
+    s_b, lat_b = project_points(ln.centerline, ln.s, sc.agents.states[k, :, :2])
+    assert np.allclose(lat_b[sc.agents.valid[k]], bike.lateral, atol=0.02), "it keeps its kerb position from the start"
+    s_e, lat_e = project_points(ln.centerline, ln.s, sc.ego[:, :2])
+    assert lat_e.min() < -ln.width + 0.2 and s_e[-1] > s_b[-1] + 10.0, "the expert overtakes on the offside (right)"
+    # a logged bicycle is replayed in the reactive world too (nuPlan's IDM agents are vehicles only)
+    obs = build_observation("reactive")
+    obs.initialize(sc)
+    frame = obs.observe()
+    assert AgentType.BICYCLE in set(int(t) for t in frame.types)
+    assert _pdm_final_s(sc, ln) < s_b[-1] + 2.0, "PDM-Closed stays behind it"
 
 
 def test_kerbside_obstacle_is_nudged_by_the_expert_and_stops_idm():

@@ -11,7 +11,7 @@ import numpy as np
 
 from sah_cli.geometry import Array, smoothstep5
 from sah_cli.scenario.paths import LanePath
-from sah_cli.types import Behavior
+from sah_cli.types import AgentType, Behavior
 
 DT = 0.1
 REAR_FRAC = 0.218  # rear bumper -> rear axle, as a fraction of the length (Pacifica 1.127 / 5.176)
@@ -84,6 +84,12 @@ class VehicleSpec:
     # changes into ``cut_in.lane`` as soon as the gap to the car behind there allows, whatever
     # MOBIL says, and then slows to ``cut_in.speed_factor`` x the limit
     cut_in: CutIn | None = None
+    agent_type: int = AgentType.VEHICLE  # what the log calls it (a cyclist: BICYCLE)
+    lateral: float = 0.0  # [m] its constant offset from the lane centreline, + = left (a cyclist's kerb position)
+    # the ego only: it also changes lanes for speed (MOBIL's optional changes), e.g. to overtake
+    # a cyclist it cannot pass inside the lane; by default the expert ego changes lanes only where
+    # its route or a bypass needs it
+    overtakes: bool = False
 
 
 @dataclass(frozen=True)

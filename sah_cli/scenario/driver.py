@@ -80,8 +80,9 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
             s0 = path.lane_start[spec.lane] + spec.s
             veh = Vehicle(spec=spec, path=path, s=float(s0), v=float(spec.speed), index=len(self.vehs))
             xy = path.point(s0)
-            veh.x, veh.y = float(xy[0]), float(xy[1])
             veh.yaw = float(path.heading_at(s0))
+            veh.x = float(xy[0]) - math.sin(veh.yaw) * spec.lateral
+            veh.y = float(xy[1]) + math.cos(veh.yaw) * spec.lateral
             veh.lanes_used.append(spec.lane)
             self.vehs.append(veh)
         self._env = [self._envelope(v) for v in self.vehs]
@@ -121,7 +122,7 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
         return Occupants(occ)
 
     def _lateral(self, veh: Vehicle, t: float, s: float) -> float:
-        d = veh.lc_offset(t)
+        d = veh.lc_offset(t) + veh.spec.lateral
         if self.nudges:
             d += self._nudge_offset(veh, s)
         if veh.spec.is_ego and self.bypass_accepted:

@@ -41,7 +41,7 @@ class LaneChanges:
         # no lane change right before a junction, unless the route needs it (then even from standstill)
         if s_in > lane.length - (1.0 if need else 8.0):
             return
-        if not need and not (spec.params.speed_lane_changes and not spec.is_ego):
+        if not need and not (spec.params.speed_lane_changes and (spec.overtakes or not spec.is_ego)):
             return
         gap, v_lead = self._lead(i, veh, occ, t, step)
         p = self._idm_params(veh)

@@ -436,7 +436,7 @@ def realise(plan: Plan, scenario_id: str, scenario_type: str, seed: int, rng: np
     for k in range(n_veh):
         spec = plan.vehicles[k + 1]
         states[k], valid[k] = log.vehicles[k], log.vehicle_valid[k]
-        types[k] = AgentType.VEHICLE
+        types[k] = spec.agent_type
         size[k] = (spec.length, spec.width, spec.height)
         behavior[k] = spec.behavior
         lanes.append(tuple(lid for lid in log.vehicle_lanes[k] if lid in cropped.lanes))
@@ -518,7 +518,7 @@ def expert_problems(sc: Scenario, log: WorldLog | None = None) -> list[str]:
                             f"at t={(step - HISTORY_STEPS) * sc.dt:.1f}s")
         # no vehicle of the log runs into a pedestrian
         ped = ag.types == AgentType.PEDESTRIAN
-        veh = ag.types == AgentType.VEHICLE
+        veh = np.isin(ag.types, [AgentType.VEHICLE, AgentType.BICYCLE])  # everything the driver steps
         if ped.any() and veh.any():
             hit = boxes_overlap(a_box[ped][:, None], a_box[veh][None]) & ag.valid[ped][:, None] & ag.valid[veh][None]
             if hit.any():

@@ -7,9 +7,10 @@ place fits (the caller's scene is left as it is otherwise):
 
 - **blocking vehicle** (no scripted lead only): a double-parked car, a van, a bin lorry or a bus at
   a stop standing across the centreline of the ego's lane 25-65 m ahead of the ego's bumper at the
-  scenario start (at least a gentle stop's distance), on a road with a free
-  same-direction lane on the offside. The expert pulls out into that lane when the gap there is
-  clear and comes back (its bypass); a planner that cannot change lanes waits behind it.
+  scenario start (at least a gentle stop's distance). The expert pulls out into the same-direction
+  lane on the offside, or on a street with one lane each way into the oncoming lane (gen-13), when
+  the gap there is clear and comes back (its bypass); a planner that cannot change lanes waits
+  behind it.
 - **cut-in**: a car in a neighbour lane, a little faster than the ego, changes into the ego's lane
   2-6 m in front of its bumper 0.5-3 s into the scenario (a logged agent: it does not react in
   non-reactive runs), and in most cases then slows down (1-2 m/s^2) to turn off or look for parking.
@@ -17,6 +18,12 @@ place fits (the caller's scene is left as it is otherwise):
   from crosswalks, across the road at walking speed, reaching the ego's lane when the expert ego
   is 25-40 m away, and never nearer than a firm stop (a logged pedestrian with its real velocity,
   timed on the expert's approach).
+- **cyclist in the kerb lane** (gen-13): a cyclist riding ahead of the ego in its kerb lane,
+  0.8-1.4 m out from the lane's kerb edge (clear of the gutter and of car doors), at 3.5-6.5 m/s.
+  A logged bicycle: replayed in both the non-reactive and the reactive worlds, as nuPlan replays
+  every non-vehicle agent. The expert overtakes it through the free same-direction lane on the
+  offside (a MOBIL change for speed, which the expert ego otherwise does not make); a planner
+  that keeps to its lane follows it, or passes it inside the lane where the room allows.
 
 The chances and ranges are calibrated so that the pool's worst fifth holds these situations
 (docs/fidelity.md, "The hard tail"); every scenario is still checked to be solved by the expert.
@@ -34,6 +41,7 @@ from sah_cli.scenario.actors import (
     REAR_FRAC,
     BypassSpec,
     CutIn,
+    DriverParams,
     PedestrianSpec,
     StaticSpec,
     VehicleSpec,
@@ -46,7 +54,7 @@ from sah_cli.scenario.scenario import DT, HISTORY_STEPS
 from sah_cli.types import AgentType
 
 #: chance of a lane-blocking stopped vehicle where no scripted lead drives ahead of the ego
-BLOCKING_CHANCE = 0.4
+BLOCKING_CHANCE = 0.8
 #: [m] the gap from the ego's front bumper at the scenario start to the vehicle, along its route;
 #: the lower end grows to a gentle stop's distance (v^2 / 4 + v) for fast egos
 BLOCKING_GAP = (25.0, 65.0)
@@ -60,7 +68,7 @@ BLOCKING_KINDS = (
 )
 
 #: chance of a cut-in close ahead of the ego (any regular scenario whose ego lane has a neighbour)
-CUT_IN_CHANCE = 0.3
+CUT_IN_CHANCE = 0.2
 CUT_IN_START = (0.5, 3.0)  # [s] after the scenario start (the log's 2 s of history come first)
 CUT_IN_GAP = (2.0, 6.0)  # [m] bumper to bumper in front of the ego that the cutter accepts
 CUT_IN_FASTER = (1.0, 3.0)  # [m/s] the cutter's speed above the ego's
@@ -75,15 +83,26 @@ STEP_OUT_START = (0.5, 5.0)  # [s] after the scenario start when it steps out
 STEP_OUT_SEEN = (25.0, 40.0)  # [m] the expert ego's bumper to the crossing when it enters the ego's lane
 STEP_OUT_SPEED = (1.1, 1.6)  # [m/s]
 
+#: chance of a cyclist ahead in the ego's kerb lane (where the ego starts in a kerb lane that has
+#: a same-direction lane on its offside)
+CYCLIST_CHANCE = 0.8
+CYCLIST_GAP = (15.0, 45.0)  # [m] the ego's front bumper to the cyclist's rear at the scenario start
+CYCLIST_SPEED = (3.5, 6.5)  # [m/s] (13-23 km/h)
+CYCLIST_KERB = (0.8, 1.4)  # [m] the lane's kerb edge to the cyclist's centre
+CYCLIST_SIZE = ((1.7, 1.9), (0.6, 0.8), (1.6, 1.9))  # [m] length, width, height ranges
+CYCLIST_MAX_LIMIT = 16.0  # [m/s] no cyclist in the traffic lanes of faster roads
+
 HISTORY_S = HISTORY_STEPS * DT  # [s] the log's history before the scenario starts
 
 
-def hard_tail(plan: Plan, rng: np.random.Generator, allow_blocking: bool) -> list[Array]:
+def hard_tail(plan: Plan, rng: np.random.Generator, allow_blocking: bool, allow_overtake: bool = True) -> list[Array]:
     """Maybe add each hard-tail situation to ``plan`` (in place); see the module docstring.
 
     Args:
         allow_blocking: whether a blocking vehicle may be placed (no scripted lead, no kerbside
             obstacle already there).
+        allow_overtake: whether the ego may change lanes to overtake a cyclist (not where the
+            tagged situation is the ego's own lane change).
 
     Returns:
         box corners ``[4, 2]`` that background traffic must keep clear of.
@@ -95,6 +114,8 @@ def hard_tail(plan: Plan, rng: np.random.Generator, allow_blocking: bool) -> lis
         keep += cut_in(plan, rng)
     if rng.random() < STEP_OUT_CHANCE:
         keep += stepping_out_pedestrian(plan, rng)
+    if rng.random() < CYCLIST_CHANCE and allow_overtake:
+        keep += kerb_lane_cyclist(plan, rng)
     return keep
 
 
@@ -104,8 +125,8 @@ def _off_crosswalks(plan: Plan, body: shapely.Polygon, margin: float) -> bool:
 
 def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
     """A stopped vehicle across the centreline of the ego's lane ahead, passed by the expert
-    through the free same-direction lane on the offside (``plan.bypass``). Nothing is placed
-    when none of three drawn points fits.
+    through the same-direction lane on the offside or, on a street with one lane each way, the
+    oncoming lane (``plan.bypass``). Nothing is placed when none of three drawn points fits.
 
     Returns:
         box corners every 5 m along the ego's path, from half the vehicle's length past where the
@@ -133,14 +154,18 @@ def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
             continue
         lane_id = path.lanes[int(path.lane_pos[np.searchsorted(path.s, target)])]
         ln = m.lanes[lane_id]
+        # the pass goes through the same-direction lane on the offside or, on a street with one
+        # lane each way, through the oncoming lane
         offside = ln.right if m.left_hand else ln.left
+        kerb_side = ln.left if m.left_hand else ln.right
+        side_lane = offside if offside is not None else (ln.oncoming if kerb_side is None else None)
         s_in = target - path.lane_start[lane_id]
-        if ln.is_connector or offside is None:
+        if ln.is_connector or side_lane is None:
             continue
         # room to pull out before it and to come back after it inside the lane
         if s_in - length / 2 < 20.0 or s_in + length / 2 > ln.length - 45.0:
             continue
-        if not straight(ln, s_in - length, s_in + length) or not straight(m.lanes[offside], 0.0, 1e9, 0.5):
+        if not straight(ln, s_in - length, s_in + length) or not straight(m.lanes[side_lane], 0.0, 1e9, 0.5):
             continue
         x, y, h = lane_point(m, lane_id, s_in, nearside * shift)
         corners = box_corners(x, y, h, length, width)
@@ -148,9 +173,10 @@ def blocking_vehicle(plan: Plan, rng: np.random.Generator) -> list[Array]:
             continue
         plan.statics.append(StaticSpec(x, y, h, length, width, height, AgentType.VEHICLE))
         off = side_offset(m, lane_id, [corners], toward_left=not m.left_hand)
-        plan.bypass = BypassSpec(obstacles=(len(plan.statics) - 1,), offset=off, side_lanes=(offside,))
+        plan.bypass = BypassSpec(obstacles=(len(plan.statics) - 1,), offset=off, side_lanes=(side_lane,))
         plan.meta["hard_tail_blocking"] = {"kind": kind, "ahead_m": round(float(ahead), 1),
-                                           "length_m": round(length, 1), "shift_m": round(shift, 2)}
+                                           "length_m": round(length, 1), "shift_m": round(shift, 2),
+                                           "pass": "neighbour" if offside is not None else "oncoming"}
         s = np.arange(start, target, 5.0)
         xy, hs = path.point(s), path.heading_at(s)
         return [box_corners(float(p[0]), float(p[1]), float(a), 7.0, 2.5) for p, a in zip(xy, hs)]
@@ -310,3 +336,63 @@ def _clear_of_lanes(m, body: Array) -> bool:
     poly = shapely.Polygon(body)
     return not any(m.lanes[lid].polygon.intersects(poly) for lid in m.lanes_in_box(*poly.bounds))
 
+
+
+def kerb_lane_cyclist(plan: Plan, rng: np.random.Generator) -> list[Array]:
+    """A cyclist riding ahead of the ego in its kerb lane (a :class:`VehicleSpec` of type BICYCLE
+    with a constant kerbside offset; see the module docstring); the ego then may change lanes for
+    speed to overtake it. Nothing is added for a standing ego, an ego outside the kerb lane or in
+    a lane without a same-direction offside neighbour, on roads faster than
+    :data:`CYCLIST_MAX_LIMIT`, in ``changing_lane`` (whose tagged change must be the route's),
+    with a scripted lead within 60 m, a bypass or a kerbside obstacle already laid out, where
+    the cyclist's lane ends within 60 m of where it starts, or where the route does not go on
+    from both the kerb lane and the offside lane.
+
+    Returns:
+        box corners around the cyclist's start and 20 m ahead of it (kept clear of traffic spawns).
+    """
+    m = plan.map
+    ego = plan.vehicles[0]
+    ln = m.lanes[ego.lane]
+    gap = float(rng.uniform(*CYCLIST_GAP))
+    speed = float(rng.uniform(*CYCLIST_SPEED))
+    kerb = float(rng.uniform(*CYCLIST_KERB))
+    length, width, height = (float(rng.uniform(*r)) for r in CYCLIST_SIZE)
+    nearside = ln.left if m.left_hand else ln.right
+    offside = ln.right if m.left_hand else ln.left
+    lead_ahead = [v.s - ego.s for v in plan.vehicles[1:] if v.lane == ego.lane and v.s > ego.s]
+    if (ego.speed < 3.0 or ln.is_connector or nearside is not None or offside is None
+            or lane_limit(ln) > CYCLIST_MAX_LIMIT
+            or plan.bypass is not None or any(st.nudge for st in plan.statics)
+            or min(lead_ahead, default=1e9) < 60.0):
+        return []
+    # where it is at the log start: the gap at the scenario start plus what the ego gains on it
+    # over the log's history
+    ego_front = ego.length * (1.0 - REAR_FRAC)
+    s_c = ego.s + ego_front + gap + max(ego.speed - speed, 0.0) * HISTORY_S + REAR_FRAC * length
+    if ln.length - s_c < 60.0:
+        return []
+    # both the cyclist (in the ego's lane) and the overtaking ego (in the offside lane) must be
+    # able to go on along the route past the end of this lane
+    for lane_id in (ego.lane, offside):
+        try:
+            lanes, kind = follow_route(m, lane_id, ego.route, 0.0)
+        except ValueError:
+            return []
+        if len(lanes) < 2 and kind != "exit":
+            return []
+    limit = lane_limit(ln)
+    params = DriverParams(speed_factor=speed / limit, headway=1.0, a_max=0.8, b_comf=1.5, s0=1.5,
+                          politeness=0.0, speed_lane_changes=False)
+    lateral = (1.0 if m.left_hand else -1.0) * (ln.width / 2 - kerb)
+    plan.vehicles.append(VehicleSpec(
+        route=list(ego.route), lane=ego.lane, s=s_c, speed=speed, params=params, length=length,
+        width=width, height=height, lane_changes=False, agent_type=AgentType.BICYCLE, lateral=lateral))
+    ego.overtakes = True
+    plan.meta["hard_tail_cyclist"] = {"gap_m": round(gap, 1), "speed_mps": round(speed, 2),
+                                      "kerb_m": round(kerb, 2), "offset_m": round(abs(lateral), 2)}
+    keep = []
+    for s in np.arange(s_c - 6.0, s_c + 20.0, 5.0):
+        cx, cy, ch = lane_point(m, ego.lane, float(s))
+        keep.append(box_corners(cx, cy, ch, 7.0, 2.5))
+    return keep

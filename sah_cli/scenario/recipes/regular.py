@@ -44,10 +44,12 @@ def _with_traffic(plan: Plan, rng: np.random.Generator, gap=(18.0, 60.0), extra_
     ego = plan.vehicles[0]
     x, y, h = lane_point(plan.map, ego.lane, ego.s)
     # a kerbside obstacle only where no scripted lead or queue drives ahead of the ego; then
-    # the hard tail (a lane-blocking vehicle in the same place, a cut-in, a pedestrian stepping out)
+    # the hard tail (a lane-blocking vehicle in the same place, a cut-in, a pedestrian stepping out,
+    # a cyclist in the kerb lane)
     no_lead = len(plan.vehicles) == 1
     keep_clear = kerbside_obstacle(plan, rng) if no_lead else []
-    keep_clear += hard_tail(plan, rng, allow_blocking=blocking and no_lead and not keep_clear)
+    keep_clear += hard_tail(plan, rng, allow_blocking=blocking and no_lead and not keep_clear,
+                            allow_overtake=blocking)
     boxes = [ego_box(x, y, h, grow=2.0), *extra_boxes, *keep_clear]
     for v in plan.vehicles[1:]:
         vx, vy, vh = lane_point(plan.map, v.lane, v.s)
