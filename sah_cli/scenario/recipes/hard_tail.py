@@ -231,11 +231,7 @@ def cut_in(plan: Plan, rng: np.random.Generator) -> list[Array]:
                      speed_factor=slow, slow_rate=slow_rate, deadline=HISTORY_S + start_t + 4.0)))
     plan.meta["hard_tail_cut_in"] = {"at_s": round(start_t, 1), "gap_m": round(min_gap, 1),
                                      "slows_to": None if slow is None else round(slow, 2)}
-    keep = []
-    for s in np.arange(s_c - 8.0, s_c + 30.0, 5.0):
-        cx, cy, ch = lane_point(m, nb, float(s))
-        keep.append(box_corners(cx, cy, ch, 7.0, 2.5))
-    return keep
+    return _lane_boxes(m, nb, s_c - 8.0, s_c + 30.0)
 
 
 def _carriageway(m, lane_id: int) -> tuple[float, float]:
@@ -331,6 +327,12 @@ def distance_in(t: float, v: float, v_max: float, a: float) -> float:
     return float(v * t_acc + 0.5 * a * t_acc**2 + v_max * (t - t_acc))
 
 
+def _lane_boxes(m, lane: int, s0: float, s1: float) -> list[Array]:
+    """7 x 2.5 m box corners ``[4, 2]`` every 5 m along ``lane`` from arc length ``s0`` to ``s1``
+    (a stretch that background traffic must not spawn in)."""
+    return [box_corners(*lane_point(m, lane, float(s)), 7.0, 2.5) for s in np.arange(s0, s1, 5.0)]
+
+
 def _clear_of_lanes(m, body: Array) -> bool:
     """Whether a box ``[4, 2]`` stays off every lane polygon (parked beside the road)."""
     poly = shapely.Polygon(body)
@@ -343,8 +345,7 @@ def kerb_lane_cyclist(plan: Plan, rng: np.random.Generator) -> list[Array]:
     with a constant kerbside offset; see the module docstring); the ego then may change lanes for
     speed to overtake it. Nothing is added for a standing ego, an ego outside the kerb lane or in
     a lane without a same-direction offside neighbour, on roads faster than
-    :data:`CYCLIST_MAX_LIMIT`, in ``changing_lane`` (whose tagged change must be the route's),
-    with a scripted lead within 60 m, a bypass or a kerbside obstacle already laid out, where
+    :data:`CYCLIST_MAX_LIMIT`, with a scripted lead within 60 m, a bypass or a kerbside obstacle already laid out, where
     the cyclist's lane ends within 60 m of where it starts, or where the route does not go on
     from both the kerb lane and the offside lane.
 
@@ -391,8 +392,4 @@ def kerb_lane_cyclist(plan: Plan, rng: np.random.Generator) -> list[Array]:
     ego.overtakes = True
     plan.meta["hard_tail_cyclist"] = {"gap_m": round(gap, 1), "speed_mps": round(speed, 2),
                                       "kerb_m": round(kerb, 2), "offset_m": round(abs(lateral), 2)}
-    keep = []
-    for s in np.arange(s_c - 6.0, s_c + 20.0, 5.0):
-        cx, cy, ch = lane_point(m, ego.lane, float(s))
-        keep.append(box_corners(cx, cy, ch, 7.0, 2.5))
-    return keep
+    return _lane_boxes(m, ego.lane, s_c - 6.0, s_c + 20.0)
