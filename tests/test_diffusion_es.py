@@ -228,7 +228,9 @@ def test_closed_loop_replans_every_5_and_chooses_the_joint_argmax(small_interpla
     assert all(f["generations"] == 2 for f in replans) and np.isfinite(run.ego).all()
     assert all(np.isfinite(f["best_score"]) and f["best_score"] >= f["best_pdm"] for f in replans)
     chosen = [f["chosen"] for f in replans]
-    assert planner.stats.rule_fallbacks == sum(c.startswith("pdm") for c in chosen)
+    # a PDM proposal winning the argmax is the search's own choice, not a fallback (that is counted
+    # only when no diffusion member is left: the NaN test below)
+    assert planner.stats.rule_fallbacks == 0
     assert [m for m, f in zip(info.modes, info.frames) if f["replan"]] == \
         [RULE if c.startswith("pdm") else LEARNING for c in chosen]
 

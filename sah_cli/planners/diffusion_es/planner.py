@@ -196,7 +196,8 @@ class DiffusionESPlanner:
         order = np.argsort(-step.scores[step.num_rule:], kind="stable")[:LOGGED_PROPOSALS]
         shown = np.concatenate([rule_step.proposals[:, :, :3], step.proposals[order]], axis=0)
         if best < step.num_rule:
-            self.stats.rule_fallbacks += 1
+            if len(step.proposals) == 0:  # no finite member left: a fallback, not a PDM proposal winning
+                self.stats.rule_fallbacks += 1
             rec["chosen"] = f"pdm{best}"
             return Trajectory(rule_step.states[best], self._dt, commands=rule_step.commands[best], mode=RULE,
                               proposals=shown, info=info)
