@@ -21,9 +21,10 @@ place fits (the caller's scene is left as it is otherwise):
 - **cyclist in the kerb lane** (gen-13): a cyclist riding ahead of the ego in its kerb lane,
   0.8-1.4 m out from the lane's kerb edge (clear of the gutter and of car doors), at 3.5-6.5 m/s.
   A logged bicycle: replayed in both the non-reactive and the reactive worlds (nuPlan's reactive
-  world drops bicycles; docs/fidelity.md says why we keep them). The expert overtakes it through the free same-direction lane on the
-  offside (a MOBIL change for speed, which the expert ego otherwise does not make); a planner
-  that keeps to its lane follows it, or passes it inside the lane where the room allows.
+  world drops bicycles; docs/fidelity.md says why we keep them). The expert overtakes it through
+  the free same-direction lane on the offside (a MOBIL change for speed, which the expert ego
+  otherwise does not make); a planner that keeps to its lane follows it, or passes it inside the
+  lane where the room allows.
 
 The chances and ranges are calibrated so that the pool's worst fifth holds these situations
 (docs/fidelity.md, "The hard tail"); every scenario is still checked to be solved by the expert.
