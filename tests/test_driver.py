@@ -241,3 +241,59 @@ def test_a_cut_in_past_its_deadline_does_not_happen():
                         lane_changes=False, cut_in=cut)]
     log = simulate(m, cars, [], [], 150, np.zeros((150, 0), np.uint8), np.random.default_rng(0))
     assert log.vehicle_lanes[0] == (1,) and np.abs(log.vehicles[0][:, 1]).max() < 0.05
+
+
+def _merge_run(courteous: bool, seeks: bool, stream: list[tuple[float, float]], ego_speed: float = 8.0,
+               n: int = 150, ego_factor: float = 1.0):
+    """The ego in lane 2 that must change into lane 1 (its target lane), beside a stream of cars in
+    lane 1 at (start arc length, speed); no lane changes of their own."""
+    m = road(2)
+    cars = [ego(route=[100], lane=2, s=50.0, speed=ego_speed, target_lanes=(1,), seeks_gap=seeks,
+                params=DriverParams(speed_factor=ego_factor))]
+    for s, v in stream:
+        cars.append(VehicleSpec(route=[100], lane=1, s=s, speed=v, params=DriverParams(speed_factor=v / 12.0),
+                                lane_changes=False, yields_to_merge=courteous))
+    return simulate(m, cars, [], [], n, np.zeros((n, 0), np.uint8), np.random.default_rng(0))
+
+
+def _no_contact(log) -> bool:
+    e = log.ego
+    e_box = box_corners(e[:, 0] + 1.461 * np.cos(e[:, 2]), e[:, 1] + 1.461 * np.sin(e[:, 2]), e[:, 2], 5.176, 2.297)
+    for k in range(log.vehicles.shape[0]):
+        c = log.vehicles[k]
+        if boxes_overlap(e_box, box_corners(c[:, 0], c[:, 1], c[:, 2], 4.8, 2.0)).any():
+            return False
+    return True
+
+
+def test_a_courteous_driver_opens_a_gap_for_the_waiting_ego_and_a_plain_one_does_not():
+    # a car 4 m behind the ego's rear bumper in the target lane, both wanting 8 m/s: too close for
+    # the merge (it would have to brake harder than 3 m/s^2). Side by side: a courteous and a plain driver.
+    follower_s = 50.0 - 1.05 - 4.0 - 0.5 * 4.8 - 0.6  # its rear axle (REAR_FRAC) ~ 4 m behind the ego
+    runs = {c: _merge_run(c, seeks=False, stream=[(follower_s, 8.0)], n=120, ego_factor=8.0 / 12.0)
+            for c in (True, False)}
+    v_c, v_p = (np.hypot(runs[c].vehicles[0][:, 3], runs[c].vehicles[0][:, 4]) for c in (True, False))
+    # nobody reacts during the 2 s of history; then the courteous one slows and the ego gets in
+    assert abs(v_c[19] - 8.0) < 0.05 and v_c[30] < 7.5
+    assert runs[True].ego_lanes == (2, 1) and _no_contact(runs[True])
+    # the plain one keeps its speed, and the ego, as fast as it, never finds the gap
+    assert np.abs(v_p - 8.0).max() < 0.05
+    assert runs[False].ego_lanes == (2,) and np.abs(runs[False].ego[:, StateIdx.Y] + 3.5).max() < 0.05
+
+
+def test_a_gap_seeking_ego_slows_to_the_slow_lane_and_merges_into_a_gap():
+    # a queue of courteous drivers in the target lane at 4 m/s, a car every 20 m (15 m bumper to
+    # bumper); the ego at 10 m/s beside it
+    stream = [(s, 4.0) for s in np.arange(20.0, 200.0, 20.0)]
+    log = _merge_run(courteous=True, seeks=True, stream=stream, ego_speed=10.0, n=300)
+    e = log.ego
+    assert log.ego_lanes == (2, 1) and abs(e[-1, StateIdx.Y]) < 0.2 and _no_contact(log)
+    start = int(np.argmax(log.ego_lane_per_step == 1))  # the step its lane change starts
+    # it slowed gently (seeking: at most 2 m/s^2, its jerk at most 3 m/s^3) to about the queue's speed first,
+    # and rolled into the gap (SEEK_MIN_LC_SPEED), not sideways from standstill
+    assert 20 < start and 1.9 <= e[start, StateIdx.VX] < 4.0
+    assert e[20:start, StateIdx.AX].min() > -2.05
+    assert np.abs(np.diff(e[20:start, StateIdx.AX])).max() / 0.1 < 3.05  # SEEK_JERK
+    # without seeking it would not have slowed for the queue before the merge
+    plain = _merge_run(courteous=True, seeks=False, stream=stream, ego_speed=10.0, n=300)
+    assert plain.ego[20:start, StateIdx.VX].min() > e[start, StateIdx.VX] + 2.0

@@ -63,6 +63,11 @@ def sample_driver(rng: np.random.Generator, ego: bool = False) -> DriverParams:
     )
 
 
+#: [m] a courteous driver (VehicleSpec.yields_to_merge) opens a gap for the merging ego only while
+#: its front bumper is at least this far behind the ego's rear (nearer, it is already alongside)
+MERGE_YIELD_MIN_GAP = 3.0
+
+
 @dataclass
 class VehicleSpec:
     """A vehicle to simulate: where it starts, where it goes, how it drives."""
@@ -90,6 +95,14 @@ class VehicleSpec:
     # a cyclist it cannot pass inside the lane; by default the expert ego changes lanes only where
     # its route or a bypass needs it
     overtakes: bool = False
+    # a courteous driver (gen-14, the dense target lane of changing_lane): it opens a gap for an ego
+    # that waits beside it to merge in (it follows the ego's position projected onto its lane as if
+    # the ego were already in front of it, once that leaves it a gap of MERGE_YIELD_MIN_GAP)
+    yields_to_merge: bool = False
+    # a driver who must merge (gen-14, the ego of changing_lane with a dense target lane): while it
+    # needs a lane change for its route it also follows the nearest car ahead in the lane it must
+    # enter, so that it slows to that lane's speed and a gap comes alongside
+    seeks_gap: bool = False
 
 
 @dataclass(frozen=True)

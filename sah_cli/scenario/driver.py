@@ -43,6 +43,11 @@ from sah_cli.scenario.yielding import Yielding
 from sah_cli.types import EGO_STATE_DIM, StateIdx
 
 
+#: [m/s^3] how fast the acceleration of a driver seeking a gap (VehicleSpec.seeks_gap) may change
+#: (nuPlan's comfort bound on the longitudinal jerk is 4.13)
+SEEK_JERK = 3.0
+
+
 class ExpertWorld(Longitudinal, LaneChanges, Yielding):
     """Simulates vehicles, static objects and pedestrians on a map; see the module docstring.
 
@@ -89,6 +94,7 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
         self.nudges: dict[int, list[tuple[float, float, float, float, float]]] = {}
         self._nudge_cache: dict = {}
         self.static_occ = self._static_occupancy()
+        self._courteous = any(v.spec.yields_to_merge for v in self.vehs)
 
     # ------------------------------------------------------------------ helpers
     def _pos_on(self, path: LanePath, lane: int, s_in: float) -> float | None:
@@ -115,11 +121,46 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
                         sl_lane = self.map.lanes[sl]
                         s_side, _ = project_points(sl_lane.centerline, sl_lane.s, np.array([[vj.x, vj.y]]))
                         occ.append((sl, float(s_side[0]) - 3.0, 0.0, 0.0, j, "veh"))
+        occ += self._merge_signal(t)
         for lid, s_in, k in self.static_occ:
             occ.append((lid, s_in, 0.0, 0.0, -1 - k, "static"))
         for m in np.flatnonzero(ped_on):
             occ += self._ped_occupancy(int(m), ped_xy[m])
         return Occupants(occ)
+
+    def _merge_signal(self, t: float) -> list[tuple]:
+        """The ego's wish to merge, seen by courteous drivers (:attr:`VehicleSpec.yields_to_merge`):
+        while the ego needs a lane change for its route and is not yet changing, its position
+        projected onto each neighbour lane that brings it closer to the route, as an occupant of
+        kind ``"merge"`` (only courteous drivers follow it, see ``Longitudinal._lead``)."""
+        if not self._courteous:
+            return []
+        ego = next((v for v in self.vehs if v.spec.is_ego), None)
+        if ego is None:
+            return []
+        return [(side, s_side, ego.v, ego.back, ego.index, "merge") for side, s_side in self._merge_sides(ego, t)]
+
+    def _merge_sides(self, veh: Vehicle, t: float) -> list[tuple[int, float]]:
+        """(neighbour lane, the vehicle's rear axle projected onto its centreline) for each
+        neighbour lane that brings ``veh`` closer to its route, while it needs a lane change and is
+        not changing yet (and not in its 2 s of history); empty otherwise."""
+        if not veh.valid or veh.changing(t) or t < 2.0:
+            return []
+        lane_id = veh.path.lane_at(veh.s)
+        lane = self.map.lanes[lane_id]
+        if lane.is_connector:
+            return []
+        n_cur = self._changes_needed(veh.spec, lane_id)
+        if n_cur == 0:
+            return []
+        out = []
+        for side in (lane.left, lane.right):
+            if side is None or self._changes_needed(veh.spec, side) >= n_cur:
+                continue
+            sl = self.map.lanes[side]
+            s_side, _ = project_points(sl.centerline, sl.s, np.array([[veh.x, veh.y]]))
+            out.append((side, float(s_side[0])))
+        return out
 
     def _lateral(self, veh: Vehicle, t: float, s: float) -> float:
         d = veh.lc_offset(t) + veh.spec.lateral
@@ -202,6 +243,11 @@ class ExpertWorld(Longitudinal, LaneChanges, Yielding):
                     t0, v_start, rate = veh.slow_down
                     v0 = max(v0, v_start - rate * (t - t0))
                 a = idm_accel(veh.v, v0, gap, v_lead, self._idm_params(veh))
+                if veh.spec.seeks_gap:
+                    # it keeps a place in the other lane's gaps, and drives smoothly doing so: its
+                    # acceleration changes by at most SEEK_JERK (before, during and after the merge)
+                    a = min(a, self._seek_accel(i, veh, occ, t))
+                    a = min(max(a, veh.a - SEEK_JERK * DT), veh.a + SEEK_JERK * DT)
                 # the ego brakes like a careful driver (its log is scored for comfort); traffic can
                 # brake harder
                 acc[i] = min(max(a, -EGO_DECEL_MAX if veh.spec.is_ego else -6.0), veh.spec.params.a_max)

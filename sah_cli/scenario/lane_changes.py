@@ -21,6 +21,12 @@ from sah_cli.scenario.paths import LanePath, build_path, follow_route
 from sah_cli.types import Behavior
 
 
+#: [m/s] a driver seeking a gap (VehicleSpec.seeks_gap) starts its merge only at this speed or more
+SEEK_MIN_LC_SPEED = 2.0
+#: [m / m] ... and spreads it over at least this much travel (at its current speed) per metre sideways
+SEEK_TRAVEL_RATIO = 6.0
+
+
 class LaneChanges:
     """Lane changes and bypasses of :class:`~sah_cli.scenario.driver.ExpertWorld`."""
 
@@ -32,6 +38,8 @@ class LaneChanges:
             return
         if spec.is_ego and t < 2.0 + DT:
             return  # the ego keeps its lane during the 2 s history: the scenario starts in that lane
+        if spec.seeks_gap and veh.v < SEEK_MIN_LC_SPEED:
+            return  # a merge into a slow queue rolls in: not a sideways move from standstill
         lane_id = veh.path.lane_at(veh.s)
         lane = self.map.lanes[lane_id]
         if lane.is_connector:
@@ -98,7 +106,11 @@ class LaneChanges:
                 best = (incentive, new_path, s_new, float(lat[0]))
         if best is not None:
             _, new_path, s_new, lat = best
-            self._start_change(i, veh, new_path, s_new, lat, spec.params.lc_duration, t)
+            duration = spec.params.lc_duration
+            if spec.seeks_gap:
+                # slow merges take longer: at least SEEK_TRAVEL_RATIO m of travel per m sideways
+                duration = max(duration, SEEK_TRAVEL_RATIO * abs(lat) / veh.v)
+            self._start_change(i, veh, new_path, s_new, lat, duration, t)
 
     def _start_change(self, i: int, veh: Vehicle, new_path: LanePath, s_new: float, lat: float,
                       duration: float, t: float) -> None:

@@ -13,7 +13,16 @@ import math
 import numpy as np
 
 from sah_cli.geometry import Array, project_points, wrap_angle
-from sah_cli.scenario.actors import UNPOSTED_LIMIT, Occupants, Vehicle
+from sah_cli.scenario.actors import MERGE_YIELD_MIN_GAP, UNPOSTED_LIMIT, Occupants, Vehicle
+
+#: [m/s^2] a driver seeking a gap in the lane it must enter (VehicleSpec.seeks_gap) falls in behind
+#: the nearest car there that it can match with this deceleration
+SEEK_GAP_DECEL = 2.0
+#: [s] the headway it keeps to that car while it waits for the gap behind the car to be safe
+SEEK_HEADWAY = 0.9
+#: [1/s^2], [1/s] the spring and damper gains of its gap keeping (0.55 rad/s, damping ratio 0.7)
+SEEK_KP = 0.3
+SEEK_KV = 0.77
 
 
 def idm_accel(v: float, v0: float, gap: float, v_lead: float, p: dict) -> float:
@@ -62,6 +71,34 @@ class Longitudinal:
             env = self._env[veh.index]
         return float(np.interp(veh.s + veh.v * 1.0, veh.path.s, env))
 
+    def _seek_accel(self, i: int, veh: Vehicle, occ: list[tuple], t: float) -> float:
+        """The acceleration of a driver who must merge into a slower lane (``VehicleSpec.seeks_gap``),
+        +inf when nothing there concerns it.
+
+        It aims at the gap behind a car of that lane: the one beside it if there is one (it drops
+        back behind it; a courteous follower of that car then widens the gap), else the nearest one
+        ahead that it can match with SEEK_GAP_DECEL (it passes the nearer ones). A spring-damper on
+        the distance to its place in that gap (its front SEEK_HEADWAY x its speed + 2 m behind the
+        car's rear) and on the speed difference, floored at -SEEK_GAP_DECEL: it slows to that
+        lane's speed gently, and MOBIL takes the gap once it is safe.
+        """
+        by_lane = occ.by_lane if isinstance(occ, Occupants) else Occupants(occ).by_lane
+        best_s, best_gap, best_v = math.inf, math.inf, 0.0
+        for side, s_side in self._merge_sides(veh, t):
+            for _lane, s_in, v, back, owner, kind in by_lane.get(side, ()):
+                if owner == i or kind != "veh" or owner < 0:
+                    continue
+                if s_in + self.vehs[owner].front <= s_side - veh.back:
+                    continue  # wholly behind it
+                gap = s_in - back - (s_side + veh.front)
+                closing = max(veh.v - v, 0.0)
+                if (gap <= 0.0 or closing * closing < 2.0 * SEEK_GAP_DECEL * gap) and s_in < best_s:
+                    best_s, best_gap, best_v = s_in, gap, v
+        if not math.isfinite(best_s):
+            return math.inf
+        error = best_gap - (2.0 + SEEK_HEADWAY * veh.v)
+        return max(SEEK_KP * error + SEEK_KV * (best_v - veh.v), -SEEK_GAP_DECEL)
+
     def _lead(self, i: int, veh: Vehicle, occ: list[tuple], t: float, step: int) -> tuple[float, float]:
         """(gap, lead speed) of the nearest thing ahead on the path of vehicle ``i``."""
         best_gap, best_v = 1e9, 0.0
@@ -82,7 +119,11 @@ class Longitudinal:
                 if pos <= s_ego or pos > horizon:
                     continue
                 gap = pos - back - s_front
-                if kind == "veh" and owner >= 0:
+                if kind == "merge":
+                    # a courteous driver lets the waiting ego in, if it is still far enough behind
+                    if veh.spec.yields_to_merge and MERGE_YIELD_MIN_GAP < gap < best_gap:
+                        best_gap, best_v = gap, v
+                elif kind == "veh" and owner >= 0:
                     vj = self.vehs[owner]
                     # a vehicle merging into this lane from the side counts once it is mostly in it
                     if gap < best_gap and not self._yield_ignores(veh, vj, t):

@@ -10,7 +10,7 @@ from sah_cli.scenario.scenario import Scenario
 from sah_cli.types import LONG_TAIL_TYPES, NUPLAN_TYPES, SahError
 
 #: Bump when a recipe, the expert driver or the towns change: cached splits are regenerated.
-GENERATOR_VERSION = "gen-13"
+GENERATOR_VERSION = "gen-14"
 
 RECIPES = {**regular.RECIPES, **longtail.RECIPES}
 TOWN_CHOICES = {**regular.TOWN_CHOICES, **longtail.TOWN_CHOICES}

@@ -26,6 +26,13 @@ place fits (the caller's scene is left as it is otherwise):
   otherwise does not make); a planner that keeps to its lane follows it, or passes it inside the
   lane where the room allows.
 
+A fifth situation belongs to one type and lives in its recipe (``regular.changing_lane``, gen-14):
+the lane the route needs is a dense, slow queue for the turn, and the ego has to merge into one of
+its gaps; half of its cars let the waiting ego in (``VehicleSpec.yields_to_merge``), and the expert
+ego falls in beside a gap before it changes (``VehicleSpec.seeks_gap``). Its logged cars do not
+react in non-reactive runs: a planner that merges elsewhere than the expert did meets cars that
+leave it no room, and cars that leave the slow queue for the lane the expert vacated.
+
 The chances and ranges are calibrated so that the pool's worst fifth holds these situations
 (docs/fidelity.md, "The hard tail"); every scenario is still checked to be solved by the expert.
 """

@@ -31,6 +31,14 @@ from sah_cli.types import AgentType, TurnKind
 
 DURATION = 15.0
 ROUTE_LEN = 700.0
+#: changing_lane (gen-14): chance that the lane the route needs carries dense traffic, with these
+#: rear-axle gaps [m] (5-15 m bumper to bumper for the generator's 4.5-5.3 m cars) instead of the
+#: 30-70 m of the other lanes (docs/fidelity.md, "The hard tail")
+DENSE_MERGE_CHANCE = 0.5
+DENSE_MERGE_GAP = (10.0, 20.0)
+#: chance that a car of the dense lane lets the waiting ego in (opens a gap behind the ego's
+#: position); the others keep their headway
+MERGE_COURTESY = 0.5
 
 
 def _pick(rng: np.random.Generator, items: list):
@@ -40,7 +48,10 @@ def _pick(rng: np.random.Generator, items: list):
 
 
 def _with_traffic(plan: Plan, rng: np.random.Generator, gap=(18.0, 60.0), extra_boxes=(), radius=110.0,
-                  blocking: bool = True, **kw) -> Plan:
+                  blocking: bool = True, dense_lanes: tuple[int, ...] = (), dense_gap=None, **kw) -> Plan:
+    """Background traffic with rear-axle gaps ``gap`` on every lane within ``radius`` of the ego,
+    after the kerbside obstacle and the hard tail; ``dense_lanes`` get ``dense_gap`` instead
+    (spawned first, so the other lanes' cars keep clear of them)."""
     ego = plan.vehicles[0]
     x, y, h = lane_point(plan.map, ego.lane, ego.s)
     # a kerbside obstacle only where no scripted lead or queue drives ahead of the ego; then
@@ -57,7 +68,18 @@ def _with_traffic(plan: Plan, rng: np.random.Generator, gap=(18.0, 60.0), extra_
     for st in plan.statics:
         from sah_cli.geometry import box_corners
         boxes.append(box_corners(st.x, st.y, st.yaw, st.length + 3, st.width + 2))
-    plan.vehicles += spawn_traffic(plan.map, rng, np.array([x, y]), radius, gap, boxes, **kw)
+    lanes = None
+    if dense_lanes:
+        dense = spawn_traffic(plan.map, rng, np.array([x, y]), radius, dense_gap, boxes, lanes=list(dense_lanes),
+                              **kw)
+        for v in dense:
+            v.yields_to_merge = bool(rng.random() < MERGE_COURTESY)
+            vx, vy, vh = lane_point(plan.map, v.lane, v.s)
+            boxes.append(ego_box(vx, vy, vh, grow=1.5))
+        plan.vehicles += dense
+        lanes = [lid for lid in plan.map.lanes_near(np.array([x, y]), radius)
+                 if lid not in dense_lanes and (kw.get("allow_connectors") or not plan.map.lanes[lid].is_connector)]
+    plan.vehicles += spawn_traffic(plan.map, rng, np.array([x, y]), radius, gap, boxes, lanes=lanes, **kw)
     plan.pedestrians += junction_pedestrians(plan, rng)
     return plan
 
@@ -319,9 +341,14 @@ def changing_lane(rng, town):
     plan.vehicles[0].route[0] = ln.roadblock
     jn = m.lanes[conn].intersection
     plan.light_programs = green_at(m.light_programs, jn, m.lanes[conn].light_group, float(rng.uniform(4.0, 9.0)))
-    plan.meta = {"junction": jn}
+    # the hard tail (gen-14): the lane the route needs is often a queue for the turn, and the ego
+    # has to merge into one of its gaps (the expert's mandatory merge takes 0.6 x its headways)
+    dense = bool(rng.random() < DENSE_MERGE_CHANCE)
+    plan.meta = {"junction": jn, "dense_target_lane": dense}
+    plan.vehicles[0].seeks_gap = dense
     # (no lane-blocking vehicle: the expert's pass of it would replace the tagged lane change)
-    return _with_traffic(plan, rng, gap=(30.0, 70.0), blocking=False)
+    return _with_traffic(plan, rng, gap=(30.0, 70.0), blocking=False,
+                         dense_lanes=(nb,) if dense else (), dense_gap=DENSE_MERGE_GAP)
 
 
 def following_lane_with_lead(rng, town):
