@@ -547,6 +547,26 @@ def test_resume_key_holds_the_scenario_digest(tmp_path):
     assert other_planner[0].config_hash != same[0].config_hash
 
 
+def test_resume_key_holds_the_checkpoint_content(tmp_path):
+    """A row simulated with a checkpoint that was retrained in place (same path, new weights) must
+    not be reused: the checkpoint file's digest is part of each task's key."""
+    from omegaconf import OmegaConf
+
+    from sah_cli.cli.simulate import build_tasks
+
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"weights, first training")
+    cfg = OmegaConf.create({"planner": {"name": "sah_drive", "model": {"name": "d16", "checkpoint": str(ckpt)}},
+                            "observation": {"name": "nonreactive"}, "controller": {"name": "command_replay"},
+                            "max_steps": None, "seed": 0, "logs": False, "viz": False, "out": str(tmp_path),
+                            "split": {"name": "val14"}})
+    row = {"id": "val14/stopping_with_lead/000", "type": "stopping_with_lead", "digest": "aaaa"}
+    first = build_tasks(cfg, [row], tmp_path)[0].config_hash
+    assert build_tasks(cfg, [row], tmp_path)[0].config_hash == first
+    ckpt.write_bytes(b"weights, second training")
+    assert build_tasks(cfg, [row], tmp_path)[0].config_hash != first
+
+
 @pytest.mark.parametrize("worker, expected", [({"name": "sequential", "threads": 3}, 3),
                                               ({"name": "sequential"}, 1),
                                               ({"name": "process"}, 1)])  # one task: runs in this process

@@ -58,6 +58,11 @@ def build_tasks(cfg: DictConfig, rows: list[dict], cache: Path) -> list:
     key = {"planner": planner, "observation": observation, "controller": controller,
            "max_steps": cfg.max_steps, "seed": cfg.seed, "logs": bool(cfg.logs), "viz": bool(cfg.viz),
            "agents": AGENTS_VERSION}
+    if isinstance(planner.get("model"), dict):
+        from sah_cli.planners.diffusion.checkpoint import weights_key
+
+        # the weights' content, not only their path: a checkpoint retrained in place changes the rows
+        key.update(weights_key(planner))
     out = Path(cfg.out)
     # the scenario's content digest is part of the key: a row simulated on a scenario that has
     # since been regenerated differently (another generator version) is not reused on resume

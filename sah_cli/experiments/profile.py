@@ -379,10 +379,15 @@ class TraceJob:
         from sah_cli.experiments.runner import config_hash
         from sah_cli.sim.observations import AGENTS_VERSION
 
+        weights = {}
+        if isinstance(self.planner.get("model"), dict):
+            from sah_cli.planners.diffusion.checkpoint import weights_key
+
+            weights = weights_key(self.planner)
         return config_hash({"planner": self.planner, "observation": self.observation, "controller": self.controller,
                             "max_steps": self.max_steps, "seed": self.seed, "threads": self.threads,
                             "scenario": self.scenario.id, "digest": digest, "version": TRACE_VERSION,
-                            "agents": AGENTS_VERSION})
+                            "agents": AGENTS_VERSION, **weights})
 
 
 def trace_path(out: Path, planner: str, scenario: str) -> Path:

@@ -67,6 +67,37 @@ def resolve_checkpoint(value: str | os.PathLike | None, model_name: str = "d16")
     return Path(text).expanduser()
 
 
+def checkpoint_file_digest(value: str | os.PathLike | None, model_name: str = "d16") -> str | None:
+    """The first 16 hex digits of the SHA-256 of the file a ``model.checkpoint`` value names, or
+    None when none is configured or the file does not exist (the planner's own check reports that).
+
+    Part of a simulation row's resume key: a row simulated with a checkpoint that has since been
+    retrained in place (the same path, e.g. the shipped ``builtin:d16_mini.pt``) is not reused.
+    """
+    import hashlib
+
+    try:
+        path = resolve_checkpoint(value, model_name)
+    except SahError:
+        return None
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def weights_key(planner: Mapping[str, Any]) -> dict[str, str | None]:
+    """``{"checkpoint_sha256": ...}`` for a planner config with a ``model.checkpoint``, else ``{}``:
+    what a resume key adds so that rows of other weights at the same path are not reused."""
+    model = planner.get("model")
+    if not isinstance(model, Mapping) or model.get("checkpoint") is None:
+        return {}
+    return {"checkpoint_sha256": checkpoint_file_digest(model["checkpoint"], str(model.get("name", "d16")))}
+
+
 @dataclass(frozen=True)
 class CheckpointMeta:
     """What a planner needs besides the weights (see the module docstring for the fields)."""
