@@ -333,11 +333,11 @@ def test_mine_on_a_tiny_pool_writes_the_list_the_split_then_uses(tmp_path, capsy
                                                                                         splits_mod.GENERATOR_VERSION)
     assert data["miner_config_hash"] == mining.miner_config_hash()
     # the kept scenario is the one PDM-Closed scored worst, by the mining rows stored in the cache
-    h = data["miner_config_hash"]
+    hr = mining.mining_rows_hash()
     mined = []
     for sid, _, _ in splits_mod.split_spec("test14-hard-pool", per_type=2, types=("stationary_in_traffic",)).entries():
         digest = load_scenario(splits_mod.cache_file(cache, sid)).digest
-        mined.append(read_row(cache / "test14-hard" / f"mining-{h}", sid, mining.config_key(h, digest)))
+        mined.append(read_row(mining.mining_rows_dir(cache), sid, mining.config_key(hr, digest)))
     worst = min(mined, key=lambda r: (r["score"] if r["status"] == "ok" else 0.0, r["scenario_id"]))
     assert [s["id"] for s in data["scenarios"]] == [worst["scenario_id"]]
     assert data["scenarios"][0]["score"] == worst["score"]
@@ -348,6 +348,42 @@ def test_mine_on_a_tiny_pool_writes_the_list_the_split_then_uses(tmp_path, capsy
     # and a list mined on another pool size is not silently used for the full-size split
     rc, _, err = _listing(tiny[:2] + ["split.types=[stationary_in_traffic]"], capsys)
     assert rc == 2 and "pool size per type 2, the current one is 100" in err
+
+
+def test_a_remine_after_a_generator_change_simulates_only_changed_scenarios(tmp_path, monkeypatch):
+    """Mining rows are keyed by the scenario digest, not the generator version: after a version bump
+    that leaves a scenario's content alone, re-mining takes its stored row back (no simulation),
+    while the list records the new version; a scenario whose content changed is simulated again."""
+    import json
+
+    from sah_cli.experiments import mining, runner
+
+    path, cache = tmp_path / "mined.json", tmp_path / "cache"
+    kw = dict(list_path=path, types=("stationary_in_traffic",), pool_per_type=2, keep_per_type=1, workers=1)
+    first = mining.mine(cache, **kw)
+    real_execute = runner.execute
+    simulated: list[str] = []
+
+    def counting_execute(todo, *args):
+        simulated.extend(t.scenario_id for t in todo)
+        return real_execute(todo, *args)
+
+    monkeypatch.setattr(runner, "execute", counting_execute)
+    monkeypatch.setattr(mining, "GENERATOR_VERSION", "gen-test")
+    monkeypatch.setattr(splits_mod, "GENERATOR_VERSION", "gen-test")
+    again = mining.mine(cache, **kw)
+    assert simulated == []
+    assert again["generator_version"] == "gen-test" and json.loads(path.read_text()) == again
+    assert again["scenarios"] == first["scenarios"] and again["miner_config_hash"] != first["miner_config_hash"]
+    # a pool scenario whose row key (its digest) no longer matches is simulated again
+    sid = first["scenarios"][0]["id"]
+    digest = load_scenario(splits_mod.cache_file(cache, sid)).digest
+    row = runner.row_path(mining.mining_rows_dir(cache), sid)
+    stored = json.loads(row.read_text())
+    assert stored["config_hash"] == mining.config_key(mining.mining_rows_hash(), digest)
+    row.write_text(json.dumps({**stored, "config_hash": mining.config_key(mining.mining_rows_hash(), "0" * 16)}))
+    mining.mine(cache, **kw)
+    assert simulated == [sid]
 
 
 def _straight_two_lane_plan(seed: int, speed: float = 9.0):

@@ -14,7 +14,9 @@ a one-line error naming the command that re-mines it (``sah scenarios --split te
 
 This module composes the split for the CLI (:func:`split_rows`): the scenario stage below knows
 nothing of mining. Mining keeps its per-scenario simulation rows in
-``<cache>/test14-hard/mining-<hash>/``, so an interrupted mining resumes where it stopped.
+``<cache>/test14-hard/mining-<hash>/``, keyed by each scenario's digest, so an interrupted mining
+resumes where it stopped and a re-mine after a generator change simulates only the scenarios that
+changed.
 """
 
 from __future__ import annotations
@@ -71,6 +73,21 @@ def miner_config_hash(planner: dict | None = None) -> str:
     return config_hash({"planner": planner if planner is not None else mining_planner_config(),
                         "observation": MINER_OBSERVATION, "controller": MINER_CONTROLLER,
                         "generator": GENERATOR_VERSION})
+
+
+def mining_rows_hash(planner: dict | None = None) -> str:
+    """Hash of what changes a mining simulation row besides the scenario, whose digest is in each
+    row's key (:func:`config_key`): the PDM-Closed config, the observation, the controller and the
+    town generator version (the digest covers a map's centerlines, not its other layers).
+
+    The scenario generator's version is not in it: after a generator change a re-mine simulates
+    only the pool scenarios whose digest changed, as ``sah simulate`` resumes its run folders."""
+    from sah_cli.experiments.runner import config_hash
+    from sah_cli.map.towns import TOWN_GENERATOR_VERSION
+
+    return config_hash({"planner": planner if planner is not None else mining_planner_config(),
+                        "observation": MINER_OBSERVATION, "controller": MINER_CONTROLLER,
+                        "towns": TOWN_GENERATOR_VERSION})
 
 
 def select_hardest(rows: list[dict], keep: int = KEEP_PER_TYPE) -> list[dict]:
@@ -198,14 +215,14 @@ def mine(cache: Path, list_path: Path | None = None, types: tuple[str, ...] = NU
                        f"got {keep_per_type}")
     path = Path(list_path) if list_path is not None else default_list_path()
     planner = mining_planner_config()
-    h = miner_config_hash(planner)
+    h, hr = miner_config_hash(planner), mining_rows_hash(planner)
     pool = split_spec(POOL_NAME, per_type=pool_per_type, types=types)
     gen = (lambda d, t: progress(f"generating {POOL_NAME}", d, t)) if progress else None
     pool_rows = ensure_entries(POOL_NAME, pool.entries(), cache, workers=workers, progress=gen)
     tasks = [Task(scenario_id=r["id"], scenario_type=r["type"], scenario_file=str(cache_file(cache, r["id"])),
                   split=POOL_NAME, planner=planner, observation={"name": MINER_OBSERVATION},
-                  controller=MINER_CONTROLLER, config_hash=config_key(h, r["digest"])) for r in pool_rows]
-    rows = run_tasks(tasks, cache / MINED_NAME / f"mining-{h}", {"name": "process", "workers": workers},
+                  controller=MINER_CONTROLLER, config_hash=config_key(hr, r["digest"])) for r in pool_rows]
+    rows = run_tasks(tasks, mining_rows_dir(cache, planner), {"name": "process", "workers": workers},
                      progress=(lambda row, d, t: progress("mining test14-hard (PDM-Closed)", d, t))
                      if progress else None)
     failed = [r for r in rows if r["status"] != "ok"]
@@ -226,8 +243,14 @@ def mine(cache: Path, list_path: Path | None = None, types: tuple[str, ...] = NU
     return data
 
 
+def mining_rows_dir(cache: Path, planner: dict | None = None) -> Path:
+    """Where mining keeps its simulation rows: ``<cache>/test14-hard/mining-<rows hash>/``."""
+    return Path(cache) / MINED_NAME / f"mining-{mining_rows_hash(planner)}"
+
+
 def config_key(miner_hash: str, digest: str) -> str:
-    """The row key of one mining simulation: the miner config and the scenario's digest."""
+    """The row key of one mining simulation: the rows hash (:func:`mining_rows_hash`) and the
+    scenario's digest."""
     from sah_cli.experiments.runner import config_hash
 
     return config_hash({"miner": miner_hash, "scenario": digest})
