@@ -66,8 +66,9 @@ def mining_planner_config() -> dict:
 
 
 def miner_config_hash(planner: dict | None = None) -> str:
-    """Hash of everything that changes a mining simulation row: the PDM-Closed config, the
-    observation, the controller and the generator version."""
+    """The hash a mined list records (``miner_config_hash``) and is checked against: the PDM-Closed
+    config, the observation, the controller and the generator version (the simulation rows are
+    keyed by :func:`mining_rows_hash`, without the generator version)."""
     from sah_cli.experiments.runner import config_hash
 
     return config_hash({"planner": planner if planner is not None else mining_planner_config(),
