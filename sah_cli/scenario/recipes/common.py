@@ -323,6 +323,14 @@ def lane_ahead(road_map: RoadMap, lane: int, s: float, dist: float) -> tuple[int
 
 
 # ---------------------------------------------------------------------------- traffic
+def traffic_lanes(road_map: RoadMap, centre: Array, radius: float, allow_connectors: bool = False,
+                  exclude: tuple[int, ...] = ()) -> list[int]:
+    """The lanes :func:`spawn_traffic` fills by default: those within ``radius`` of ``centre``
+    (connectors only if allowed), less ``exclude``."""
+    return [lid for lid in road_map.lanes_near(centre, radius)
+            if (allow_connectors or not road_map.lanes[lid].is_connector) and lid not in exclude]
+
+
 def spawn_traffic(road_map: RoadMap, rng: np.random.Generator, centre: Array, radius: float,
                   gap_range: tuple[float, float], occupied: list[Array], speed_factor: float = 0.8,
                   lanes: list[int] | None = None, behavior: Behavior = Behavior.DEFAULT,
@@ -335,8 +343,7 @@ def spawn_traffic(road_map: RoadMap, rng: np.random.Generator, centre: Array, ra
     each car can stop behind the car ahead and before the end of its lane.
     """
     if lanes is None:
-        lanes = [lid for lid in road_map.lanes_near(centre, radius)
-                 if allow_connectors or not road_map.lanes[lid].is_connector]
+        lanes = traffic_lanes(road_map, centre, radius, allow_connectors)
     specs: list[VehicleSpec] = []
     boxes = [b for b in occupied]
     for lid in lanes:

@@ -25,6 +25,7 @@ from sah_cli.scenario.recipes.common import (
     route_from,
     spawn_traffic,
     town_map,
+    traffic_lanes,
     vehicle_size,
 )
 from sah_cli.types import AgentType, TurnKind
@@ -77,8 +78,7 @@ def _with_traffic(plan: Plan, rng: np.random.Generator, gap=(18.0, 60.0), extra_
             vx, vy, vh = lane_point(plan.map, v.lane, v.s)
             boxes.append(ego_box(vx, vy, vh, grow=1.5))
         plan.vehicles += dense
-        lanes = [lid for lid in plan.map.lanes_near(np.array([x, y]), radius)
-                 if lid not in dense_lanes and (kw.get("allow_connectors") or not plan.map.lanes[lid].is_connector)]
+        lanes = traffic_lanes(plan.map, np.array([x, y]), radius, bool(kw.get("allow_connectors")), dense_lanes)
     plan.vehicles += spawn_traffic(plan.map, rng, np.array([x, y]), radius, gap, boxes, lanes=lanes, **kw)
     plan.pedestrians += junction_pedestrians(plan, rng)
     return plan
