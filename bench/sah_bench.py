@@ -6,9 +6,10 @@ Reported per split: the slowest SAH-Drive call, its 99th percentile, its median 
 the median learning call at N = n_max (the largest batch, what the slowest call should be), the
 real-time factor (total planning time / simulated time), the same for PDM-Closed and the ratio
 SAH / PDM; how close the diffusion sampling comes to the CPU's compute bound (the model's FLOPs per
-sample over the measured time, against the GFLOP/s of a large matrix product on the same threads);
-and the sampling time and page faults with glibc's default allocator and with ``sah``'s
-(:mod:`sah_cli.runtime`), each in fresh processes.
+sample over the measured time, against the GFLOP/s of a large matrix product on the same threads)
+and the spread of that identical call repeated (median, 90th percentile, slowest: the machine's own
+noise, which the slowest closed-loop call also carries); and the sampling time and page faults with
+glibc's default allocator and with ``sah``'s (:mod:`sah_cli.runtime`), each in fresh processes.
 
 Run: ``.venv/bin/python -m bench.sah_bench`` (``make bench`` calls :func:`bench_sah`).
 """
@@ -44,6 +45,11 @@ def _run(sc, cfg: dict, obs: str):
     planner = build_planner(cfg, sc)
     run, info = run_scenario(sc, planner, build_observation(obs), build_controller(default_controller(cfg)))
     return run, info
+
+
+#: Repetitions of the identical N = 256 sampling call: its median sets the compute-bound ratio, its
+#: spread (90th percentile, slowest) shows how much the machine alone varies one call.
+SPREAD_REPS = 40
 
 
 def denoiser_flops(feature_dim: int = 16, ffn: int = 1024, layers: int = 8, tokens: int = 21) -> float:
@@ -188,7 +194,7 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
     gen = torch.Generator().manual_seed(0)
     propose(model, meta, hist, 256, generator=gen)
     times = []
-    for _ in range(5):
+    for _ in range(SPREAD_REPS):
         t = time.perf_counter()
         propose(model, meta, hist, 256, generator=gen)
         times.append(time.perf_counter() - t)
@@ -196,6 +202,13 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
     peak = matmul_gflops(threads)
     out.update({"diffusion_n256_sampling_gflops": round(achieved, 1), "matmul_1024_gflops": round(peak, 1),
                 "diffusion_fraction_of_matmul_rate": round(achieved / peak, 2)})
+    # The same call repeated: how much this machine alone spreads one call (the slowest call's noise).
+    ms = 1e3 * np.array(times)
+    out.update({"diffusion_n256_sampling_repeats": SPREAD_REPS,
+                "diffusion_n256_sampling_ms_median_p90_max": [round(float(np.median(ms)), 1),
+                                                              round(float(np.percentile(ms, 90)), 1),
+                                                              round(float(ms.max()), 1)],
+                "diffusion_n256_sampling_max_over_median": round(float(ms.max() / np.median(ms)), 2)})
     out.update(allocator_effect(256, (1, threads)))
     return out
 
