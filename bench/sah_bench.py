@@ -198,17 +198,18 @@ def bench_sah(cache: Path | None = None, per_type: int = 1, threads: int = 2) ->
         t = time.perf_counter()
         propose(model, meta, hist, 256, generator=gen)
         times.append(time.perf_counter() - t)
-    achieved = denoiser_flops() * 256 * meta.sample_steps / statistics.median(times) / 1e9
+    ms = 1e3 * np.array(times)
+    median_ms = float(np.median(ms))
+    achieved = denoiser_flops() * 256 * meta.sample_steps / (median_ms / 1e3) / 1e9
     peak = matmul_gflops(threads)
     out.update({"diffusion_n256_sampling_gflops": round(achieved, 1), "matmul_1024_gflops": round(peak, 1),
                 "diffusion_fraction_of_matmul_rate": round(achieved / peak, 2)})
     # The same call repeated: how much this machine alone spreads one call (the slowest call's noise).
-    ms = 1e3 * np.array(times)
     out.update({"diffusion_n256_sampling_repeats": SPREAD_REPS,
-                "diffusion_n256_sampling_ms_median_p90_max": [round(float(np.median(ms)), 1),
+                "diffusion_n256_sampling_ms_median_p90_max": [round(median_ms, 1),
                                                               round(float(np.percentile(ms, 90)), 1),
                                                               round(float(ms.max()), 1)],
-                "diffusion_n256_sampling_max_over_median": round(float(ms.max() / np.median(ms)), 2)})
+                "diffusion_n256_sampling_max_over_median": round(float(ms.max()) / median_ms, 2)})
     out.update(allocator_effect(256, (1, threads)))
     return out
 
