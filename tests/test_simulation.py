@@ -164,17 +164,19 @@ def test_idm_drives_on_and_stops_for_a_car_ahead(small_val14):
     planner.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
     free = planner.compute_trajectory(_idm_input(sc))
     assert free.states.shape == (17, 11) and free.dt == 0.5
-    # on a free road it heads for nuPlan's 10 m/s target (whatever the limit) along its path
+    # on a free road it heads for the starting lane's limit, at least the ego speed (nuPlan v1.x)
     v_start = float(sc.ego[HISTORY_STEPS, StateIdx.VX])
-    assert abs(v_start - 10.0) > 1.0  # the test is only meaningful if the ego starts off 10 m/s
-    assert abs(free.states[-1, StateIdx.VX] - 10.0) < 0.5
-    assert np.hypot(*(free.states[-1, :2] - free.states[0, :2])) > 8.0 * 0.8 * min(v_start, 10.0)
-    # use_speed_limit=true: the starting lane's limit, at least the ego speed (nuPlan's intent)
-    intended = IDMPlanner(IDMPlannerConfig(use_speed_limit=True))
-    intended.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
-    intended.compute_trajectory(_idm_input(sc))
-    limit = float(sc.map.lanes[intended.path.lanes[0]].speed_limit)
-    assert intended.target == pytest.approx(max(limit, v_start)) and intended.target != 10.0
+    limit = float(sc.map.lanes[planner.path.lanes[0]].speed_limit)
+    assert planner.target == pytest.approx(max(limit, v_start))
+    assert abs(planner.target - 10.0) > 1.0  # the test is only meaningful off devkit v0.2's 10 m/s
+    v_end = free.states[-1, StateIdx.VX]
+    assert planner.target - 1.5 < v_end <= planner.target  # 8 s of IDM's a = 1 m/s^2 towards it
+    assert np.hypot(*(free.states[-1, :2] - free.states[0, :2])) > 8.0 * 0.8 * min(v_start, planner.target)
+    # use_speed_limit=false: devkit v0.2, whose target setter never stored the limit: always 10 m/s
+    v02 = IDMPlanner(IDMPlannerConfig(use_speed_limit=False))
+    v02.initialize(PlannerInitialization(sc.map, sc.route, sc.goal))
+    fixed = v02.compute_trajectory(_idm_input(sc))
+    assert v02.target == 10.0 and abs(fixed.states[-1, StateIdx.VX] - 10.0) < 0.5
     # a stopped car 35 m ahead on the path: the plan ends behind it, nearly stopped; at 70 m it is
     # beyond nuPlan's 40 m occupancy radius and not seen yet
     path = planner.path

@@ -1,8 +1,8 @@
 # nuPlan's IDM planner along the route centerline (sah_cli/planners/idm.py)
 name: idm
-target_velocity: 10.0  # [m/s] the IDM target speed; nuPlan's planner always drives at it (its
-                       # attempt to use the speed limit is a no-op, see sah_cli/planners/idm.py)
-use_speed_limit: false  # true: target the starting lane's limit (at least the ego's speed) instead
+target_velocity: 10.0  # [m/s] the IDM target where the starting lane has no speed limit
+use_speed_limit: true  # the starting lane's limit, at least the ego's speed, fixed at the first call
+                       # (nuPlan devkit v1.x); false: always target_velocity (devkit v0.2's setter bug)
 min_gap_to_lead_agent: 1.0  # [m]
 headway_time: 1.5  # [s]
 accel_max: 1.0  # [m/s^2]

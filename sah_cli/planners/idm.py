@@ -13,12 +13,12 @@ with forward Euler for 16 samples of 0.5 s (8 s). Objects are held at their curr
 (nuPlan's static occupancy map); the lead's speed is its speed projected on the ego's heading
 (negative for oncoming traffic, as in nuPlan).
 
-Target speed: nuPlan's ``IDMPlanner._initialize_ego_path`` means to set the IDM target to the
-starting lane's speed limit (at least the ego's speed), but ``IDMPolicy.target_velocity``'s setter
-only asserts and never stores the value, so nuPlan's IDM planner always drives at the configured
-``target_velocity`` (10 m/s). ``use_speed_limit: false`` (the default) reproduces that;
-``use_speed_limit: true`` gives the intended behaviour (fixed at the first call, never lowered for
-curves or slower lanes later on).
+Target speed: at the first call the IDM target is fixed to the starting lane's speed limit, at
+least the ego's speed (nuPlan's ``IDMPlanner._initialize_ego_path``, devkit v1.0 and later: the
+v1.2 behind every IDM figure the paper quotes; 10 m/s where a lane has no limit), and never lowered
+for curves or slower lanes later on. ``use_speed_limit: false`` reproduces devkit v0.2, whose
+``IDMPolicy.target_velocity`` setter only asserted and never stored the value, so its planner
+always drove at ``target_velocity`` (10 m/s).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from sah_cli.types import LightState, StateIdx, TurnKind
 class IDMPlannerConfig:
     """nuPlan's ``idm_planner.yaml`` constants."""
 
-    target_velocity: float = 10.0  # [m/s] the IDM target speed (nuPlan: always this, see the module doc)
-    use_speed_limit: bool = False  # true: the starting lane's limit (at least the ego speed) instead
+    target_velocity: float = 10.0  # [m/s] the IDM target where the starting lane has no speed limit
+    use_speed_limit: bool = True  # false: always target_velocity (devkit v0.2, see the module doc)
     min_gap_to_lead_agent: float = 1.0  # [m]
     headway_time: float = 1.5  # [s]
     accel_max: float = 1.0  # [m/s^2]
@@ -182,10 +182,10 @@ class IDMPlanner:
         """The IDM target speed [m/s] (see the module docstring)."""
         cfg = self.cfg
         if not cfg.use_speed_limit:
-            return cfg.target_velocity  # nuPlan as it runs
+            return cfg.target_velocity  # devkit v0.2
         lane_limit = self.map.lanes[self.path.lanes[0]].speed_limit
         limit = float(lane_limit) if np.isfinite(lane_limit) and lane_limit > 0 else cfg.target_velocity
-        return max(limit, v_ego)  # nuPlan as it means to
+        return max(limit, v_ego)  # devkit v1.x
 
     def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
         cfg = self.cfg
