@@ -201,6 +201,27 @@ def _horizon_constants(n_h: int) -> tuple[np.ndarray, tuple[float, ...]]:
     return w, tuple(float(x) for x in (i.sum(), (i * i).sum(), *c_b, *c_c))
 
 
+@lru_cache(maxsize=64)
+def _law_constants(n_h: int, dt: float, params: LQRParameters) -> tuple[np.ndarray, ...]:
+    """The scalar factors of :func:`_command_columns`, each computed as a Python float in the
+    order the law uses it and kept as a 0-d float64 array: the same values, but a ufunc takes a 0-d
+    array several times faster than a Python float (numpy 2's scalar promotion), and on the
+    15-wide columns of a PDM call that overhead is most of the law's cost."""
+    p1, p2, cb0, cb1, cb2, cc0, cc1, cc2 = _horizon_constants(n_h)[1]
+    inv_l = 1.0 / params.wheel_base
+    gain = n_h * dt
+    k_lon = params.q_longitudinal * gain / (params.q_longitudinal * gain * gain + params.r_longitudinal)
+    q_e, q_h, q_d = params.q_lateral
+    g_d = n_h * dt
+    values = (k_lon, dt, np.pi, _TWO_PI, float(n_h), p1, p2, cb0, cb1, cb2, cc0, cc1, cc2, dt * dt * inv_l, dt * dt,
+              inv_l, dt * inv_l, q_e, q_h, q_d * g_d * g_d + params.r_lateral, q_d * g_d, params.stopping_velocity,
+              -params.stopping_gain, 0.0)
+    out = tuple(np.array(v, dtype=np.float64) for v in values)
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
 def _command_columns(x, y, yaw, v0, steer, ref_x, ref_y, ref_yaw, v_ref, moments, n_h: int, dt: float,
                      params: LQRParameters):
     """The control law on ``[N]`` columns; ``moments [5, N]`` = curvature window @ weights.
@@ -217,41 +238,38 @@ def _command_columns(x, y, yaw, v0, steer, ref_x, ref_y, ref_yaw, v_ref, moments
     the terminal state ``x_free + g u`` costs a few array operations; then
     ``u = -(g^T Q wrap(x_free)) / (g^T Q g + R)``.
     """
-    p1, p2, cb0, cb1, cb2, cc0, cc1, cc2 = _horizon_constants(n_h)[1]
-    inv_l = 1.0 / params.wheel_base
+    (k_lon, c_dt, c_pi, c_2pi, c_nh, c_p1, c_p2, c_cb0, c_cb1, c_cb2, c_cc0, c_cc1, c_cc2, c_dt2l, c_dt2,
+     c_invl, c_dtl, c_qe, c_qh, c_den0, c_qdgd, c_stopv, c_neg_gain, c_zero) = _law_constants(n_h, dt, params)
     # 1. longitudinal: v_H = v0 + (H dt) u, cost q (v_H - v_ref)^2 + r u^2
-    gain = n_h * dt
-    accel = (params.q_longitudinal * gain / (params.q_longitudinal * gain * gain + params.r_longitudinal)) * (
-        v_ref - v0)
+    accel = k_lon * (v_ref - v0)
     # 2. lateral errors in the reference pose's frame
     dx, dy = x - ref_x, y - ref_y
     c, s = np.cos(ref_yaw), np.sin(ref_yaw)
     e0 = dy * c - dx * s
-    h0 = np.remainder(yaw - ref_yaw + np.pi, _TWO_PI) - np.pi
+    h0 = np.remainder(yaw - ref_yaw + c_pi, c_2pi) - c_pi
     # 3. terminal lateral state, eq. (1)-(3)
-    alpha = accel * dt
+    alpha = accel * c_dt
     vv, va, aa = v0 * v0, v0 * alpha, alpha * alpha
-    sum_a = dt * (n_h * v0 + p1 * alpha)
-    sum_ab = (dt * dt * inv_l) * (cb0 * vv + cb1 * va + cb2 * aa)
-    sum_ac = (dt * dt * inv_l) * (cc0 * vv + cc1 * va + cc2 * aa)
-    sum_ag = (dt * dt) * (moments[2] * vv + moments[3] * va + moments[4] * aa)
-    b_h = sum_a * inv_l
-    c_h = (dt * inv_l) * (p1 * v0 + p2 * alpha)
-    g_h_total = dt * (moments[0] * v0 + moments[1] * alpha)
+    sum_a = c_dt * (c_nh * v0 + c_p1 * alpha)
+    sum_ab = c_dt2l * (c_cb0 * vv + c_cb1 * va + c_cb2 * aa)
+    sum_ac = c_dt2l * (c_cc0 * vv + c_cc1 * va + c_cc2 * aa)
+    sum_ag = c_dt2 * (moments[2] * vv + moments[3] * va + moments[4] * aa)
+    b_h = sum_a * c_invl
+    c_h = c_dtl * (c_p1 * v0 + c_p2 * alpha)
+    g_h_total = c_dt * (moments[0] * v0 + moments[1] * alpha)
     e_free = e0 + h0 * sum_a + steer * sum_ab - sum_ag
-    h_free = np.remainder(h0 + steer * b_h - g_h_total + np.pi, _TWO_PI) - np.pi
-    g_e, g_h, g_d = dt * sum_ac, dt * c_h, n_h * dt
-    q_e, q_h, q_d = params.q_lateral
-    num = q_e * g_e * e_free + q_h * g_h * h_free
-    den = q_e * g_e * g_e + q_h * g_h * g_h + (q_d * g_d * g_d + params.r_lateral)
-    if q_d:
-        num = num + (q_d * g_d) * (np.remainder(steer + np.pi, _TWO_PI) - np.pi)
+    h_free = np.remainder(h0 + steer * b_h - g_h_total + c_pi, c_2pi) - c_pi
+    g_e, g_h = c_dt * sum_ac, c_dt * c_h
+    num = c_qe * g_e * e_free + c_qh * g_h * h_free
+    den = c_qe * g_e * g_e + c_qh * g_h * g_h + c_den0
+    if params.q_lateral[2]:
+        num = num + c_qdgd * (np.remainder(steer + c_pi, c_2pi) - c_pi)
     steer_rate = -num / den
     # 4. stopping mode
-    stop = (v_ref <= params.stopping_velocity) & (v0 <= params.stopping_velocity)
+    stop = (v_ref <= c_stopv) & (v0 <= c_stopv)
     if stop.any():
-        accel = np.where(stop, -params.stopping_gain * (v0 - v_ref), accel)
-        steer_rate = np.where(stop, 0.0, steer_rate)
+        accel = np.where(stop, c_neg_gain * (v0 - v_ref), accel)
+        steer_rate = np.where(stop, c_zero, steer_rate)
     return accel, steer_rate
 
 

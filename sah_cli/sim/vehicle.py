@@ -9,6 +9,7 @@ There are no acceleration or steering-rate limits; only the steering angle is cl
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -17,6 +18,19 @@ from sah_cli.types import EGO_STATE_DIM, StateIdx
 
 S = StateIdx
 _TWO_PI = 2.0 * np.pi
+
+
+@lru_cache(maxsize=64)
+def _step_constants(model: KinematicBicycle, dt: float) -> tuple[np.ndarray, ...]:
+    """The scalar factors of :meth:`KinematicBicycle.step_columns` as 0-d float64 arrays: the same
+    values as the Python floats, but a ufunc takes a 0-d array several times faster (numpy 2's
+    scalar promotion), which is most of a step's cost on a PDM call's 15 columns."""
+    values = (dt / (dt + model.accel_time_constant), dt / (dt + model.steering_time_constant), dt, np.pi, _TWO_PI,
+              model.wheel_base, -model.max_steering, model.max_steering, 0.0)
+    out = tuple(np.array(v, dtype=np.float64) for v in values)
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True)
@@ -64,24 +78,25 @@ class KinematicBicycle:
         The kernel behind :meth:`propagate`, laid out so a closed-loop rollout can keep its states
         as contiguous rows without transposing at every step.
         """
+        k_accel, k_steer, c_dt, c_pi, c_2pi, c_wb, c_lo, c_hi, c_zero = _step_constants(self, dt)
         v, yaw, steer = cur[S.VX], cur[S.YAW], cur[S.STEER]
         # 1. first-order lags: new = old + dt / (dt + tau) * (ideal - old), ideal steering = old + dt * rate,
         #    so the applied steering rate is dt / (dt + tau) * commanded rate.
-        accel = cur[S.AX] + (dt / (dt + self.accel_time_constant)) * (accel_cmd - cur[S.AX])
-        steer_rate = (dt / (dt + self.steering_time_constant)) * steer_rate_cmd
+        accel = cur[S.AX] + k_accel * (accel_cmd - cur[S.AX])
+        steer_rate = k_steer * steer_rate_cmd
         # 2. forward Euler: the pose uses the current speed and steering, v and delta the lagged commands
-        v_dt = dt * v
+        v_dt = c_dt * v
         out[S.X] = cur[S.X] + v_dt * np.cos(yaw)
         out[S.Y] = cur[S.Y] + v_dt * np.sin(yaw)
-        out[S.YAW] = np.remainder(yaw + v_dt * np.tan(steer) / self.wheel_base + np.pi, _TWO_PI) - np.pi
-        out[S.VX] = v + dt * accel
-        out[S.VY] = 0.0
+        out[S.YAW] = np.remainder(yaw + v_dt * np.tan(steer) / c_wb + c_pi, c_2pi) - c_pi
+        out[S.VX] = v + c_dt * accel
+        out[S.VY] = c_zero
         out[S.AX] = accel
-        out[S.AY] = 0.0
-        out[S.STEER] = np.minimum(np.maximum(steer + dt * steer_rate, -self.max_steering), self.max_steering)
+        out[S.AY] = c_zero
+        out[S.STEER] = np.minimum(np.maximum(steer + c_dt * steer_rate, c_lo), c_hi)
         out[S.STEER_RATE] = steer_rate
-        out[S.YAW_RATE] = out[S.VX] * np.tan(out[S.STEER]) / self.wheel_base
-        out[S.YAW_ACC] = (out[S.YAW_RATE] - cur[S.YAW_RATE]) / dt
+        out[S.YAW_RATE] = out[S.VX] * np.tan(out[S.STEER]) / c_wb
+        out[S.YAW_ACC] = (out[S.YAW_RATE] - cur[S.YAW_RATE]) / c_dt
 
     def rollout(self, initial: np.ndarray, commands: np.ndarray, dt: float) -> np.ndarray:
         """Apply a command sequence open-loop.

@@ -259,7 +259,6 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
     c_yaw = np.ascontiguousarray(cands.yaw[path_of].transpose(1, 0, 2))
     c_agent = np.ascontiguousarray(cands.is_agent[path_of].transpose(1, 0, 2))
     c_red = np.ascontiguousarray(((cands.obj < 0) & (cands.obj != _NO_OBJECT))[path_of].transpose(1, 0, 2))
-    agents_ahead, red_ahead = 0, False
     prog = np.empty((num_steps + 1, n_p))
     speed = np.empty((num_steps + 1, n_p))
     prog[0] = s0[path_of]
@@ -274,30 +273,67 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
     end_x = path_len - params.length / 2.0
     on_centre = path_of == 0
     lead_object = None
+    # the lead-update steps, and per update the forecast sample and the chosen candidate (for the
+    # agents-ahead count and the red-light flag, evaluated once after the loop)
+    updates = [k for k in range(1, num_steps + 1) if k % cfg.lead_update_rate == 0 or (k == 1 and not cfg.zero_first_lead)]
+    upd_j = np.array([min(k // sample_every, n_j - 1) for k in updates], dtype=np.int64)
+    upd_c = np.zeros((len(updates), n_p), dtype=np.int64)
+    upd_has = np.zeros((len(updates), n_p), dtype=bool)
+    next_update, u = (updates[0] if updates else -1), 0
+    # per-step scratch rows: the IDM step below computes, element by element, exactly
+    # ratio = (s_min + v (headway + (v - lead_v) / (2 sqrt(a b)))) / max(lead_x - s, s_min),
+    # acc = a (1 - (v / v0)^delta - ratio^2), s' = s + dt v, v' = v + dt clip(acc, -b, a)
+    num, den = np.empty(n_p), np.empty(n_p)
+    # the constants as 0-d float64 arrays: the same values, but a ufunc takes them several times
+    # faster than Python floats (numpy 2's scalar promotion); on 15-wide rows that overhead is the cost
+    c_inv_root, c_headway, c_s_min, c_one, c_a, c_neg_b, c_dt, c_zero, c_inf, c_tiny = (
+        np.array(x, dtype=np.float64) for x in (inv_root, headway, s_min, 1.0, a, -b, dt, 0.0, np.inf, 1e-5))
     for k in range(1, num_steps + 1):
         s, v = prog[k - 1], speed[k - 1]
-        if k % cfg.lead_update_rate == 0 or (k == 1 and not cfg.zero_first_lead):
-            j = min(k // sample_every, n_j - 1)
+        if k == next_update:
+            j = int(upd_j[u])
             s_col = s[:, None]
             # only objects ahead of the ego's progress; gap from the front bumper
-            gap = np.where(c_s[j] > s_col, np.maximum(c_gap[j] - s_col, 0.0), np.inf)
+            gap = np.where(c_s[j] > s_col, np.maximum(c_gap[j] - s_col, c_zero), c_inf)
             c = np.argmin(gap, axis=1)
             g = gap[rows, c]
-            has = g < np.inf
-            heading = np.interp(np.minimum(np.maximum(s, 1e-5), path_len) + base, s_table, h_table)
+            has = g < c_inf
+            heading = np.interp(np.minimum(np.maximum(s, c_tiny), path_len) + base, s_table, h_table)
             lead_x = np.where(has, s + g, end_x)
-            lead_v = np.where(has, c_speed[j, rows, c] * np.cos(c_yaw[j, rows, c] - heading), 0.0)
-            agents_ahead = max(agents_ahead, int((np.isfinite(gap) & c_agent[j]).sum(axis=1).max(initial=0)))
-            red_ahead = red_ahead or bool((has & c_red[j, rows, c]).any())
+            lead_v = np.where(has, c_speed[j, rows, c] * np.cos(c_yaw[j, rows, c] - heading), c_zero)
+            upd_c[u], upd_has[u] = c, has
             if k == 2:
                 lead_object = _nearest_agent(gap[on_centre], cands.obj[0, j], cands.is_agent[0, j])
+            u += 1
+            next_update = updates[u] if u < len(updates) else -1
         elif k == 1:  # PDM's step-1 quirk: the lead state is still all zeros
             lead_x, lead_v = np.zeros(n_p), np.zeros(n_p)
-        ratio = (s_min + v * (headway + (v - lead_v) * inv_root)) / np.maximum(lead_x - s, s_min)
+        np.subtract(v, lead_v, out=num)
+        num *= c_inv_root
+        num += c_headway
+        num *= v
+        num += c_s_min
+        np.subtract(lead_x, s, out=den)
+        np.maximum(den, c_s_min, out=den)
+        num /= den  # ratio
         free = (v * inv_target) ** cfg.exponent if even else np.abs(v * inv_target) ** cfg.exponent
-        acc = a * (1.0 - free - ratio * ratio)
-        prog[k] = s + dt * v
-        speed[k] = v + dt * np.minimum(np.maximum(acc, -b), a)
+        np.subtract(c_one, free, out=free)
+        num *= num
+        free -= num
+        free *= c_a  # acc
+        np.multiply(v, c_dt, out=prog[k])
+        prog[k] += s
+        np.maximum(free, c_neg_b, out=free)
+        np.minimum(free, c_a, out=free)
+        free *= c_dt
+        np.add(v, free, out=speed[k])
+    agents_ahead, red_ahead = 0, False
+    if updates:
+        # Shape: (U, P, C) the gaps of every update step again, vectorised: objects ahead count
+        s_upd = prog[np.array(updates) - 1][:, :, None]
+        ahead = np.isfinite(np.where(c_s[upd_j] > s_upd, np.maximum(c_gap[upd_j] - s_upd, 0.0), np.inf))
+        agents_ahead = int((ahead & c_agent[upd_j]).sum(axis=2).max(initial=0))
+        red_ahead = bool((upd_has & c_red[upd_j[:, None], rows[None, :], upd_c]).any())
     prog, speed = prog.T.copy(), speed.T.copy()
     poses = np.empty((n_p, num_steps + 1, 3))
     for i in range(len(paths)):
