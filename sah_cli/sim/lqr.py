@@ -267,7 +267,7 @@ def _command_columns(x, y, yaw, v0, steer, ref_x, ref_y, ref_yaw, v_ref, moments
     steer_rate = -num / den
     # 4. stopping mode
     stop = (v_ref <= c_stopv) & (v0 <= c_stopv)
-    if stop.any():
+    if np.count_nonzero(stop):  # (ndarray.any costs ~5x more on a 15-wide row)
         accel = np.where(stop, c_neg_gain * (v0 - v_ref), accel)
         steer_rate = np.where(stop, c_zero, steer_rate)
     return accel, steer_rate
