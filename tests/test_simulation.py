@@ -216,7 +216,7 @@ def test_idm_brakes_for_an_object_touching_its_footprint(small_val14):
     def plan(agents=None) -> np.ndarray:
         inp = _idm_input(sc, agents=agents)
         hist = inp.ego_history.copy()
-        hist[-1, StateIdx.VX] = 8.0  # below the 10 m/s target: free road means accelerating
+        hist[-1, StateIdx.VX] = 8.0  # below the target (the lane's limit): free road means accelerating
         return planner.compute_trajectory(dataclasses.replace(inp, ego_history=hist)).states
 
     ego = sc.ego[HISTORY_STEPS]
