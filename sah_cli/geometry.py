@@ -8,6 +8,19 @@ import numpy.typing as npt
 Array = npt.NDArray[np.float64]
 
 
+def frozen_scalars(*values: float) -> tuple[np.ndarray, ...]:
+    """Read-only 0-d float64 arrays of ``values``, for constants of small-array hot loops.
+
+    numpy 2 promotes a Python float operand of a ufunc slowly: on a 15-wide row ``np.maximum(a,
+    1.1)`` takes ~3x as long as with a 0-d array of the same value (``a * 1.1`` ~1.6x). The
+    arithmetic is the same float64 operation either way, so results are bit for bit equal.
+    """
+    out = tuple(np.array(v, dtype=np.float64) for v in values)
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
 def wrap_angle(a: npt.ArrayLike) -> Array:
     """Wrap angles to [-pi, pi)."""
     a = np.asarray(a, dtype=np.float64)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from sah_cli.geometry import (
     arc_length,
@@ -65,3 +66,16 @@ def test_smoothstep_ends():
     assert smoothstep5(0.0) == 0.0 and smoothstep5(1.0) == 1.0 and abs(smoothstep5(0.5) - 0.5) < 1e-12
     u = np.linspace(0, 1, 101)
     assert np.all(np.diff(smoothstep5(u)) >= 0)
+
+
+def test_frozen_scalars_compute_what_python_floats_compute():
+    from sah_cli.geometry import frozen_scalars
+
+    c_mul, c_max, c_div = frozen_scalars(1.1, -0.3, 3.7)
+    assert c_mul.shape == () and c_mul.dtype == np.float64 and not c_mul.flags.writeable
+    a = np.random.default_rng(0).normal(size=15)
+    # bit for bit the same float64 operations as with the Python floats
+    assert np.array_equal(a * c_mul, a * 1.1) and np.array_equal(np.maximum(a, c_max), np.maximum(a, -0.3))
+    assert np.array_equal(a / c_div, a / 3.7) and np.array_equal(np.remainder(a, c_div), np.remainder(a, 3.7))
+    with pytest.raises(ValueError):
+        c_mul += 1.0

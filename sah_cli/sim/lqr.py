@@ -23,7 +23,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from sah_cli.geometry import wrap_angle
+from sah_cli.geometry import frozen_scalars, wrap_angle
 from sah_cli.sim.types import PACIFICA
 from sah_cli.sim.vehicle import KinematicBicycle
 from sah_cli.types import EGO_STATE_DIM, StateIdx
@@ -204,22 +204,17 @@ def _horizon_constants(n_h: int) -> tuple[np.ndarray, tuple[float, ...]]:
 @lru_cache(maxsize=64)
 def _law_constants(n_h: int, dt: float, params: LQRParameters) -> tuple[np.ndarray, ...]:
     """The scalar factors of :func:`_command_columns`, each computed as a Python float in the
-    order the law uses it and kept as a 0-d float64 array: the same values, but a ufunc takes a 0-d
-    array several times faster than a Python float (numpy 2's scalar promotion), and on the
-    15-wide columns of a PDM call that overhead is most of the law's cost."""
+    order the law uses it, as :func:`~sah_cli.geometry.frozen_scalars` (on the 15-wide columns of a
+    PDM call the scalar overhead was most of the law's cost)."""
     p1, p2, cb0, cb1, cb2, cc0, cc1, cc2 = _horizon_constants(n_h)[1]
     inv_l = 1.0 / params.wheel_base
     gain = n_h * dt
     k_lon = params.q_longitudinal * gain / (params.q_longitudinal * gain * gain + params.r_longitudinal)
     q_e, q_h, q_d = params.q_lateral
     g_d = n_h * dt
-    values = (k_lon, dt, np.pi, _TWO_PI, float(n_h), p1, p2, cb0, cb1, cb2, cc0, cc1, cc2, dt * dt * inv_l, dt * dt,
-              inv_l, dt * inv_l, q_e, q_h, q_d * g_d * g_d + params.r_lateral, q_d * g_d, params.stopping_velocity,
-              -params.stopping_gain, 0.0)
-    out = tuple(np.array(v, dtype=np.float64) for v in values)
-    for a in out:
-        a.flags.writeable = False
-    return out
+    return frozen_scalars(k_lon, dt, np.pi, _TWO_PI, float(n_h), p1, p2, cb0, cb1, cb2, cc0, cc1, cc2,
+                          dt * dt * inv_l, dt * dt, inv_l, dt * inv_l, q_e, q_h, q_d * g_d * g_d + params.r_lateral,
+                          q_d * g_d, params.stopping_velocity, -params.stopping_gain, 0.0)
 
 
 def _command_columns(x, y, yaw, v0, steer, ref_x, ref_y, ref_yaw, v_ref, moments, n_h: int, dt: float,

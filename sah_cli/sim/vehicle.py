@@ -13,6 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from sah_cli.geometry import frozen_scalars
 from sah_cli.sim.types import PACIFICA, VehicleParameters
 from sah_cli.types import EGO_STATE_DIM, StateIdx
 
@@ -22,15 +23,11 @@ _TWO_PI = 2.0 * np.pi
 
 @lru_cache(maxsize=64)
 def _step_constants(model: KinematicBicycle, dt: float) -> tuple[np.ndarray, ...]:
-    """The scalar factors of :meth:`KinematicBicycle.step_columns` as 0-d float64 arrays: the same
-    values as the Python floats, but a ufunc takes a 0-d array several times faster (numpy 2's
-    scalar promotion), which is most of a step's cost on a PDM call's 15 columns."""
-    values = (dt / (dt + model.accel_time_constant), dt / (dt + model.steering_time_constant), dt, np.pi, _TWO_PI,
-              model.wheel_base, -model.max_steering, model.max_steering, 0.0)
-    out = tuple(np.array(v, dtype=np.float64) for v in values)
-    for a in out:
-        a.flags.writeable = False
-    return out
+    """The scalar factors of :meth:`KinematicBicycle.step_columns` as
+    :func:`~sah_cli.geometry.frozen_scalars` (on a PDM call's 15 columns the scalar overhead was
+    most of a step's cost)."""
+    return frozen_scalars(dt / (dt + model.accel_time_constant), dt / (dt + model.steering_time_constant), dt,
+                          np.pi, _TWO_PI, model.wheel_base, -model.max_steering, model.max_steering, 0.0)
 
 
 @dataclass(frozen=True)

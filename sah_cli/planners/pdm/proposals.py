@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from sah_cli.geometry import Array, box_corners
+from sah_cli.geometry import Array, box_corners, frozen_scalars
 from sah_cli.planners.pdm.config import IDMPolicyConfig
 from sah_cli.planners.pdm.forecast import Forecast
 from sah_cli.planners.pdm.path import Path
@@ -275,7 +275,8 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
     lead_object = None
     # the lead-update steps, and per update the forecast sample and the chosen candidate (for the
     # agents-ahead count and the red-light flag, evaluated once after the loop)
-    updates = [k for k in range(1, num_steps + 1) if k % cfg.lead_update_rate == 0 or (k == 1 and not cfg.zero_first_lead)]
+    updates = [k for k in range(1, num_steps + 1)
+               if k % cfg.lead_update_rate == 0 or (k == 1 and not cfg.zero_first_lead)]
     upd_j = np.array([min(k // sample_every, n_j - 1) for k in updates], dtype=np.int64)
     upd_c = np.zeros((len(updates), n_p), dtype=np.int64)
     upd_has = np.zeros((len(updates), n_p), dtype=bool)
@@ -284,10 +285,9 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
     # ratio = (s_min + v (headway + (v - lead_v) / (2 sqrt(a b)))) / max(lead_x - s, s_min),
     # acc = a (1 - (v / v0)^delta - ratio^2), s' = s + dt v, v' = v + dt clip(acc, -b, a)
     num, den = np.empty(n_p), np.empty(n_p)
-    # the constants as 0-d float64 arrays: the same values, but a ufunc takes them several times
-    # faster than Python floats (numpy 2's scalar promotion); on 15-wide rows that overhead is the cost
-    c_inv_root, c_headway, c_s_min, c_one, c_a, c_neg_b, c_dt, c_zero, c_inf, c_tiny = (
-        np.array(x, dtype=np.float64) for x in (inv_root, headway, s_min, 1.0, a, -b, dt, 0.0, np.inf, 1e-5))
+    # the constants as 0-d arrays (on 15-wide rows numpy's Python-float overhead is the cost)
+    c_inv_root, c_headway, c_s_min, c_one, c_a, c_neg_b, c_dt, c_zero, c_inf, c_tiny = frozen_scalars(
+        inv_root, headway, s_min, 1.0, a, -b, dt, 0.0, np.inf, 1e-5)
     for k in range(1, num_steps + 1):
         s, v = prog[k - 1], speed[k - 1]
         if k == next_update:
