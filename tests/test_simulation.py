@@ -19,7 +19,7 @@ from sah_cli.experiments.runner import Task, config_hash, read_row, run_tasks, s
 from sah_cli.metrics import RESULT_KEYS
 from sah_cli.planners.idm import IDMPlanner, IDMPlannerConfig, idm_step
 from sah_cli.planners.log_replay import LogReplayPlanner
-from sah_cli.planners.registry import build_planner
+from sah_cli.planners.registry import build_planner, check_planner
 from sah_cli.reports.tables import summary_frame
 from sah_cli.scenario.scenario import HISTORY_STEPS
 from sah_cli.scenario.splits import cache_file
@@ -343,8 +343,16 @@ def test_registry_errors(small_val14):
         build_planner({"name": "diffusion_es", "search": {"population": 3}}, small_val14[0])
     with pytest.raises(SahError, match="planner.regulator: must be a mapping"):
         build_planner({"name": "sah_drive", "regulator": 3}, small_val14[0])
-    with pytest.raises(SahError, match="unknown option"):
+    with pytest.raises(SahError, match="unknown key.*bogus"):
         build_planner({"name": "idm", "bogus": 1}, small_val14[0])
+    with pytest.raises(SahError, match="planner.use_speed_limit: must be true or false"):
+        build_planner({"name": "idm", "use_speed_limit": "maybe"}, small_val14[0])
+    with pytest.raises(SahError, match="target_velocity must be positive"):
+        build_planner({"name": "idm", "target_velocity": -3}, small_val14[0])
+    with pytest.raises(SahError, match="planner.horizon_s: must be a positive number, got 'abc'"):
+        build_planner({"name": "log_replay", "horizon_s": "abc"}, small_val14[0])
+    with pytest.raises(SahError, match="unknown key.*bogus"):
+        check_planner({"name": "log_replay", "horizon_s": 8.0, "bogus": 1})
 
 
 # ---------------------------------------------------------------------------- CLI

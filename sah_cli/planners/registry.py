@@ -3,7 +3,7 @@ maps planner names to classes."""
 
 from __future__ import annotations
 
-import dataclasses
+import math
 
 from sah_cli.scenario.scenario import Scenario
 from sah_cli.types import SahError
@@ -31,12 +31,27 @@ def default_controller(cfg: dict) -> str:
     return str(cfg.get("controller") or "two_stage")
 
 
-def _fields(cls, cfg: dict, planner: str) -> dict:
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(cfg) - names - {"name"})
+def _log_replay_horizon(cfg: dict) -> float:
+    """``planner.horizon_s`` of the log-replay planner [s] (a positive number; unknown keys named)."""
+    unknown = sorted(set(cfg) - {"name", "horizon_s"})
     if unknown:
-        raise SahError(f"planner {planner}: unknown option(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
-    return {k: v for k, v in cfg.items() if k in names}
+        raise SahError(f"planner log_replay: unknown key(s) {', '.join(unknown)}; valid keys: horizon_s")
+    value = cfg.get("horizon_s", 8.0)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+        raise SahError(f"planner.horizon_s: must be a positive number, got {value!r}")
+    return float(value)
+
+
+def _idm_config(cfg: dict):
+    """The IDM planner's config: unknown keys and values of the wrong type (``use_speed_limit=maybe``)
+    name the key; invalid values (a negative speed) say why."""
+    from sah_cli.planners.idm import IDMPlannerConfig
+    from sah_cli.planners.pdm.config import build_dataclass
+
+    try:
+        return build_dataclass(IDMPlannerConfig, {k: v for k, v in cfg.items() if k != "name"}, "planner")
+    except (TypeError, ValueError) as exc:
+        raise SahError(f"planner idm: {exc}") from None
 
 
 #: Test support, accepted but not offered to users (``sah_cli.planners.gate``).
@@ -57,16 +72,10 @@ def check_planner(cfg: dict) -> None:
     if name in PENDING:
         raise SahError(f"planner {name}: not implemented yet (comes with {PENDING[name]})")
     if name == "log_replay":
-        if float(cfg.get("horizon_s", 8.0)) <= 0:
-            raise SahError(f"planner log_replay: horizon_s must be positive, got {cfg.get('horizon_s')}")
+        _log_replay_horizon(cfg)
         return
     if name == "idm":
-        from sah_cli.planners.idm import IDMPlannerConfig
-
-        try:
-            IDMPlannerConfig(**_fields(IDMPlannerConfig, cfg, name))
-        except (TypeError, ValueError) as exc:
-            raise SahError(f"planner idm: {exc}") from None
+        _idm_config(cfg)
         return
     build_planner(cfg, None)  # the other planners do not need the scenario to be built
 
@@ -88,11 +97,11 @@ def build_planner(cfg: dict, scenario: Scenario | None):
         if name == "log_replay":
             from sah_cli.planners.log_replay import LogReplayPlanner
 
-            return LogReplayPlanner(scenario, horizon_s=float(cfg.get("horizon_s", 8.0)))
+            return LogReplayPlanner(scenario, horizon_s=_log_replay_horizon(cfg))
         if name == "idm":
-            from sah_cli.planners.idm import IDMPlanner, IDMPlannerConfig
+            from sah_cli.planners.idm import IDMPlanner
 
-            return IDMPlanner(IDMPlannerConfig(**_fields(IDMPlannerConfig, cfg, name)))
+            return IDMPlanner(_idm_config(cfg))
         if name == "pdm_closed":
             try:
                 from sah_cli.planners.pdm import build_pdm_planner
