@@ -138,3 +138,16 @@ TOWNS: tuple[str, ...] = ("boston", "pittsburgh", "las_vegas", "singapore")
 
 class SahError(Exception):
     """An error caused by user input (a file, a config value, a flag): printed as one line, exit 2."""
+
+
+def config_int(value, key: str, minimum: int | None = None) -> int:
+    """An integer config value (``max_steps=abc`` or ``seed=2.5`` get a one-line error naming the key)."""
+    if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+        raise SahError(f"{key} must be an integer, got {value}")
+    try:
+        out = int(value)
+    except (TypeError, ValueError):
+        raise SahError(f"{key} must be an integer, got {value}") from None
+    if minimum is not None and out < minimum:
+        raise SahError(f"{key} must be >= {minimum}, got {value}")
+    return out

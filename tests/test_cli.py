@@ -69,6 +69,22 @@ def test_bad_inputs_are_one_line_errors(capsys):
     assert "per_type" in capsys.readouterr().err
     assert main(["scenarios", "notanoverride"]) == 2
     assert "key=value" in capsys.readouterr().err
+    assert main(["scenarios", "split.per_type=abc"]) == 2
+    assert "per_type must be an integer, got abc" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("override,message", [
+    ("max_steps=abc", "max_steps must be an integer, got abc"),
+    ("seed=2.5", "seed must be an integer, got 2.5"),
+    ("worker.workers=0", "worker.workers must be >= 1, got 0"),
+    ("planner.use_speed_limit=maybe", "planner.use_speed_limit: must be true or false"),
+])
+def test_bad_run_values_stop_the_run_before_any_scenario(override, message, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["simulate", "--split", "interplan", "split.per_type=1", "split.limit=1", "planner=idm", override,
+                 "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (out / "results.csv").exists()
 
 
 @pytest.mark.parametrize("args", [

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from sah_cli.types import SahError
+from sah_cli.types import SahError, config_int
 
 
 def _as_list(value, key: str) -> list[str]:
@@ -67,8 +67,8 @@ def compose_jobs(overrides: list[str], compose: Callable[[str, list[str]], DictC
         raise SahError(f"threads must be a whole number >= 1, got {base.threads}") from None
     if threads < 1:
         raise SahError(f"threads must be >= 1, got {base.threads}")
-    if base.max_steps is not None and int(base.max_steps) < 1:
-        raise SahError(f"max_steps must be >= 1, got {base.max_steps}")
+    if base.max_steps is not None:
+        config_int(base.max_steps, "max_steps", 1)
 
     # a planner.* override goes to the planners that have the key (a new key, +planner.x, to all)
     per_planner: dict[str, DictConfig] = {p: compose("profile", [*own, f"planner={p}"]) for p in planners}

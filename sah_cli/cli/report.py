@@ -13,7 +13,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from sah_cli.types import SahError
+from sah_cli.types import SahError, config_int
 
 
 def split_arguments(items: list[str]) -> tuple[list[Path], list[str]]:
@@ -35,10 +35,7 @@ def settings(cfg: DictConfig):
 
     rep = OmegaConf.to_container(cfg.report, resolve=True)
     resamples, confidence = check_bootstrap(rep.get("bootstrap"), "report.bootstrap")
-    try:
-        seed = int(cfg.seed)
-    except (TypeError, ValueError):
-        raise SahError(f"seed must be an integer, got {cfg.seed}") from None
+    seed = config_int(cfg.seed, "seed")
     tables = rep.get("tables")
     tables = [tables] if isinstance(tables, (int, str)) else list(tables or [])
     try:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from sah_cli.types import SahError
+from sah_cli.types import SahError, config_int
 
 
 def default_out(command: str) -> Path:
@@ -16,16 +16,17 @@ def default_out(command: str) -> Path:
 
 
 def validate_run_config(cfg: DictConfig) -> None:
-    if cfg.max_steps is not None and int(cfg.max_steps) < 1:
-        raise SahError(f"max_steps must be >= 1, got {cfg.max_steps}")
-    if cfg.split.limit is not None and int(cfg.split.limit) < 1:
-        raise SahError(f"split.limit must be >= 1, got {cfg.split.limit}")
+    if cfg.max_steps is not None:
+        config_int(cfg.max_steps, "max_steps", 1)
+    if cfg.split.limit is not None:
+        config_int(cfg.split.limit, "split.limit", 1)
+    config_int(cfg.seed, "seed")
     from sah_cli.experiments.runner import check_observation, check_worker
 
     check_worker(OmegaConf.to_container(cfg.worker, resolve=True))  # a dead Ray address fails before generation
     check_observation(OmegaConf.to_container(cfg.observation, resolve=True))
-    if cfg.worker.get("workers") is not None and int(cfg.worker.workers) < 1:
-        raise SahError(f"worker.workers must be >= 1, got {cfg.worker.workers}")
+    if cfg.worker.get("workers") is not None:
+        config_int(cfg.worker.workers, "worker.workers", 1)
 
 
 def controller_name(cfg: DictConfig) -> str:

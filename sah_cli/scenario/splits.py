@@ -21,7 +21,7 @@ from pathlib import Path
 from sah_cli.scenario.io import load_scenario, read_metadata, save_scenario
 from sah_cli.scenario.recipes import ALL_TYPES, GENERATOR_VERSION, TOWN_CHOICES, generate
 from sah_cli.scenario.scenario import Scenario
-from sah_cli.types import LONG_TAIL_TYPES, NUPLAN_TYPES, SahError
+from sah_cli.types import LONG_TAIL_TYPES, NUPLAN_TYPES, SahError, config_int
 
 INDEX_NAME = "index.json"
 
@@ -99,8 +99,8 @@ def split_spec(name: str, per_type: int | None = None, types: tuple[str, ...] | 
     if name not in SPLITS and name not in MINED:
         raise SahError(f"unknown split '{name}'; valid splits: {', '.join([*SPLITS, *MINED])}")
     spec = SPLITS.get(name) or MINED[name]
-    return SplitSpec(spec.name, tuple(types) if types else spec.types,
-                     spec.per_type if per_type is None else int(per_type), spec.seed_base, spec.town, spec.kind)
+    per_type = spec.per_type if per_type is None else config_int(per_type, f"split {name}: per_type")
+    return SplitSpec(spec.name, tuple(types) if types else spec.types, per_type, spec.seed_base, spec.town, spec.kind)
 
 
 def default_cache_dir() -> Path:
