@@ -71,6 +71,9 @@ def test_bad_inputs_are_one_line_errors(capsys):
     assert "key=value" in capsys.readouterr().err
     assert main(["scenarios", "split.per_type=abc"]) == 2
     assert "per_type must be an integer, got abc" in capsys.readouterr().err
+    assert main(["scenarios", "split.types=[nudge]"]) == 2  # a key the config lacks: name the ones it has
+    assert "'split' has no key 'types' (its keys: limit, name, per_type); a new key is added with +split.types=" \
+        in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("override,message", [

@@ -57,7 +57,32 @@ def compose(config_name: str, overrides: list[str]):
             raise SahError(f"unknown {group} '{bad}'; valid: {', '.join(options)}") from None
         raise SahError(str(exc).splitlines()[0]) from None
     except (ConfigCompositionException, OverrideParseException) as exc:
-        raise SahError(str(exc).splitlines()[0]) from None
+        first = str(exc).splitlines()[0]
+        missing = re.search(r"full_key: (\S+)", str(exc.__cause__ or ""))
+        if missing is None:
+            raise SahError(first) from None
+        raise SahError(_unknown_key_message(config_name, overrides, missing.group(1))) from None
+
+
+def _unknown_key_message(config_name: str, overrides: list[str], key: str) -> str:
+    """``split.types=[a]`` on a config without ``split.types``: name the keys the node has."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from omegaconf import DictConfig
+
+    parent, _, leaf = key.rpartition(".")
+    others = [ov for ov in overrides if ov.split("=", 1)[0].lstrip("+~") != key]
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            node = hydra_compose(config_name=config_name, overrides=others)
+        for part in parent.split(".") if parent else []:
+            node = node[part]
+        keys = sorted(node.keys()) if isinstance(node, DictConfig) else []
+    except Exception:  # the other overrides fail too: their own error comes on the next run
+        keys = []
+    where = f"'{parent}'" if parent else "the config"
+    known = f" (its keys: {', '.join(map(str, keys))})" if keys else ""
+    return f"{where} has no key '{leaf}'{known}; a new key is added with +{key}=..."
 
 
 def _parser() -> argparse.ArgumentParser:
