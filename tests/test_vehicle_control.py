@@ -143,6 +143,21 @@ def test_curvature_fit_recovers_constant_arc():
     assert np.allclose(kappa, 1.0 / radius, rtol=1e-3)
 
 
+def test_curvature_fit_of_one_profile_equals_the_batched_sweep():
+    """The tracker's single profile is swept on Python floats, a batch on numpy rows: the same
+    operations, so bit for bit the same curvatures."""
+    rng = np.random.default_rng(3)
+    for k in (2, 3, 17, 81):
+        yaw = np.cumsum(rng.normal(0.0, 0.02, (4, k)), axis=1)
+        step = rng.uniform(0.0, 1.5, (4, 1))
+        poses = np.stack([np.cumsum(step * np.cos(yaw), axis=1), np.cumsum(step * np.sin(yaw), axis=1), yaw], -1)
+        vel = rng.uniform(0.0, 15.0, (4, k - 1))
+        kappa, rate = fit_curvature_profile(poses, vel, DT)
+        for b in range(4):
+            one, one_rate = fit_curvature_profile(poses[b:b + 1], vel[b:b + 1], DT)
+            assert np.array_equal(one[0], kappa[b]) and np.array_equal(one_rate[0], rate[b])
+
+
 def test_fits_match_dense_regularised_least_squares():
     """The precomputed / tridiagonal solves equal the textbook problem of A.8 in its own variables."""
     rng = np.random.default_rng(1)

@@ -151,18 +151,27 @@ def fit_curvature_profile(poses: np.ndarray, velocity: np.ndarray, dt: float,
     diag[1:] -= off
     diag[0] += initial_curvature_penalty
     # Thomas algorithm (the matrix is symmetric positive definite and diagonally dominant), on
-    # lists of [B] rows to keep the per-step overhead small.
-    d, r = list(diag), list(rhs)
+    # lists of [B] rows to keep the per-step overhead small; for a single profile (the tracker's,
+    # every simulation step) on Python floats, the same IEEE operations without numpy's per-call cost
+    single = diag.shape[1] == 1
+    d, r = (diag[:, 0].tolist(), rhs[:, 0].tolist()) if single else (list(diag), list(rhs))
     inv = 1.0 / d[0]
     c_prime, d_prime = [off * inv], [r[0] * inv]
     for i in range(1, m):
         inv = 1.0 / (d[i] - off * c_prime[-1])
         c_prime.append(off * inv)
         d_prime.append((r[i] - off * d_prime[-1]) * inv)
-    kappa = np.empty_like(diag)
-    kappa[-1] = d_prime[-1]
-    for i in range(m - 2, -1, -1):
-        kappa[i] = d_prime[i] - c_prime[i] * kappa[i + 1]
+    if single:
+        back = [0.0] * m
+        back[-1] = d_prime[-1]
+        for i in range(m - 2, -1, -1):
+            back[i] = d_prime[i] - c_prime[i] * back[i + 1]
+        kappa = np.array(back, dtype=np.float64)[:, None]
+    else:
+        kappa = np.empty_like(diag)
+        kappa[-1] = d_prime[-1]
+        for i in range(m - 2, -1, -1):
+            kappa[i] = d_prime[i] - c_prime[i] * kappa[i + 1]
     kappa = kappa.T.reshape(*lead, m)
     return kappa, np.diff(kappa, axis=-1) / dt
 
