@@ -68,7 +68,9 @@ def _unknown_key_message(config_name: str, overrides: list[str], key: str) -> st
     """``split.types=[a]`` on a config without ``split.types``: name the keys the node has."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
+    from hydra.errors import HydraException
     from omegaconf import DictConfig
+    from omegaconf.errors import OmegaConfBaseException
 
     parent, _, leaf = key.rpartition(".")
     others = [ov for ov in overrides if ov.split("=", 1)[0].lstrip("+~") != key]
@@ -78,7 +80,7 @@ def _unknown_key_message(config_name: str, overrides: list[str], key: str) -> st
         for part in parent.split(".") if parent else []:
             node = node[part]
         keys = sorted(node.keys()) if isinstance(node, DictConfig) else []
-    except Exception:  # the other overrides fail too: their own error comes on the next run
+    except (HydraException, OmegaConfBaseException, KeyError):  # another override fails too: no key list
         keys = []
     where = f"'{parent}'" if parent else "the config"
     known = f" (its keys: {', '.join(map(str, keys))})" if keys else ""
