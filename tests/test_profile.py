@@ -239,7 +239,7 @@ def test_config_overrides_scenario_threads_and_planner_keys():
     (["profile.planners=[pdm_closed,nope]"], "unknown planner 'nope'; valid:"),
     (["planner=idm"], "profile.planners"),
     (["threads=0"], "threads must be >= 1"),
-    (["threads=two"], "threads must be a whole number"),
+    (["threads=two"], "threads must be an integer, got two"),
     (["max_steps=0"], "max_steps must be >= 1"),
     (["planner.regulator.nope=1"], "no profiled planner"),
     (["profile.typo=1"], "profile.typo"),

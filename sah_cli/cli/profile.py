@@ -61,12 +61,7 @@ def compose_jobs(overrides: list[str], compose: Callable[[str, list[str]], DictC
     if not ids:
         raise SahError(f"no scenario to profile: give profile.scenarios=[ID,...] or scenario=ID; {HOW_TO_FIND}")
     refs = [parse_scenario_id(s) for s in ids]
-    try:
-        threads = int(base.threads)
-    except (TypeError, ValueError):
-        raise SahError(f"threads must be a whole number >= 1, got {base.threads}") from None
-    if threads < 1:
-        raise SahError(f"threads must be >= 1, got {base.threads}")
+    threads = config_int(base.threads, "threads", 1)
     if base.max_steps is not None:
         config_int(base.max_steps, "max_steps", 1)
 

@@ -161,17 +161,10 @@ def fit_curvature_profile(poses: np.ndarray, velocity: np.ndarray, dt: float,
         inv = 1.0 / (d[i] - off * c_prime[-1])
         c_prime.append(off * inv)
         d_prime.append((r[i] - off * d_prime[-1]) * inv)
-    if single:
-        back = [0.0] * m
-        back[-1] = d_prime[-1]
-        for i in range(m - 2, -1, -1):
-            back[i] = d_prime[i] - c_prime[i] * back[i + 1]
-        kappa = np.array(back, dtype=np.float64)[:, None]
-    else:
-        kappa = np.empty_like(diag)
-        kappa[-1] = d_prime[-1]
-        for i in range(m - 2, -1, -1):
-            kappa[i] = d_prime[i] - c_prime[i] * kappa[i + 1]
+    back = d_prime[:]  # floats or [B] rows alike
+    for i in range(m - 2, -1, -1):
+        back[i] = d_prime[i] - c_prime[i] * back[i + 1]
+    kappa = np.array(back, dtype=np.float64).reshape(m, -1)
     kappa = kappa.T.reshape(*lead, m)
     return kappa, np.diff(kappa, axis=-1) / dt
 

@@ -294,7 +294,7 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
             j = int(upd_j[u])
             s_col = s[:, None]
             # only objects ahead of the ego's progress; gap from the front bumper
-            gap = np.where(c_s[j] > s_col, np.maximum(c_gap[j] - s_col, c_zero), c_inf)
+            gap = _corridor_gaps(c_s[j], c_gap[j], s_col, c_zero, c_inf)
             c = np.argmin(gap, axis=1)
             g = gap[rows, c]
             has = g < c_inf
@@ -331,7 +331,7 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
     if updates:
         # Shape: (U, P, C) the gaps of every update step again, vectorised: objects ahead count
         s_upd = prog[np.array(updates) - 1][:, :, None]
-        ahead = np.isfinite(np.where(c_s[upd_j] > s_upd, np.maximum(c_gap[upd_j] - s_upd, 0.0), np.inf))
+        ahead = np.isfinite(_corridor_gaps(c_s[upd_j], c_gap[upd_j], s_upd, c_zero, c_inf))
         agents_ahead = int((ahead & c_agent[upd_j]).sum(axis=2).max(initial=0))
         red_ahead = bool((upd_has & c_red[upd_j[:, None], rows[None, :], upd_c]).any())
     prog, speed = prog.T.copy(), speed.T.copy()
@@ -341,6 +341,12 @@ def unroll_idm(paths: list[Path], path_of: np.ndarray, s0: Array, v0: float, tar
         if len(idx):
             poses[idx] = paths[i].interpolate(prog[idx])
     return IDMRollout(prog, speed, poses, lead_object, agents_ahead, red_ahead)
+
+
+def _corridor_gaps(c_s: Array, c_gap: Array, s: Array, zero: Array, inf: Array) -> Array:
+    """Gap [m] from the front bumper (progress ``s``, broadcast against the candidates) to every
+    corridor candidate ahead of it (arc length ``c_s``, gap start ``c_gap``); ``inf`` behind."""
+    return np.where(c_s > s, np.maximum(c_gap - s, zero), inf)
 
 
 def _nearest_agent(gap: Array, obj: np.ndarray, is_agent: np.ndarray) -> int | None:
